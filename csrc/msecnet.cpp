@@ -1,0 +1,47 @@
+// The one place where the msecnet op schemas live. Kernels register per backend in
+// csrc/cpu/*.cpp and csrc/cuda/*.cu (TORCH_LIBRARY_IMPL); fake kernels and autograd are
+// registered from Python (msecnet/ops/).
+//
+// Packed layout shared by every op: points are rows of a (n, .) tensor; `offsets` is an int32
+// tensor of cumulative segment ends with no leading zero (offsets[i] = end of segment i), the
+// convention of pointops. Dense (B, N, .) batches are the special case offsets = N, 2N, ...
+// Indices in and out are int64 rows of the packed tensor; -1 marks "no neighbour".
+#include <Python.h>
+#include <torch/library.h>
+
+extern "C" {
+// An importable module, so that `import msecnet._C` loads the library (and its registrations).
+PyObject* PyInit__C(void) {
+  static struct PyModuleDef module_def = {PyModuleDef_HEAD_INIT, "_C", nullptr, -1, nullptr};
+  return PyModule_Create(&module_def);
+}
+}
+
+TORCH_LIBRARY(msecnet, m) {
+  // ---- sampling and neighbours (csrc/{cpu,cuda}/fps*, knn*) ----
+  // Farthest point sampling per segment; sample_offsets are cumulative sample counts, total_samples
+  // = sample_offsets[-1] (passed so no device->host sync is needed); start is the per-segment
+  // local index of the first sample. Returns (total_samples,) int64 global indices.
+  m.def("fps(Tensor points, Tensor offsets, Tensor sample_offsets, int total_samples, int start) -> Tensor");
+  // k nearest ref rows of every query row within the same segment, ascending squared distance,
+  // ties to the lowest index. Returns (idx (m, k) int64, dist2 (m, k)); slots past a short
+  // segment hold idx -1 and dist2 +inf.
+  m.def("knn(Tensor query, Tensor query_offsets, Tensor ref, Tensor ref_offsets, int k) -> (Tensor, Tensor)");
+
+  // ---- feature gathers (csrc/{cpu,cuda}/interpolate*, aggregate*) ----
+  // out[i] = sum_j weight[i, j] * feat[idx[i, j]]  (idx -1 contributes nothing)
+  m.def("interpolate(Tensor feat, Tensor idx, Tensor weight) -> Tensor");
+  // Adaptive Laplacian: out[i] = mean over valid j of relu(u[idx[i, j]] - u[i]); rows of idx = rows of u.
+  m.def("edge_relu_mean(Tensor u, Tensor idx) -> Tensor");
+  // out[i] = max over valid j of x[idx[i, j]] (0 when none), plus the argmax row (-1 when none).
+  m.def("gather_max(Tensor x, Tensor idx) -> (Tensor, Tensor)");
+  // Hoisted first layer of a PN-conv: out[i, j] = g[idx[i, j]] + offset[i, j] @ weight.T
+  // (g = W_f x computed once per point; weight = W_o, (C, 3)). Returns (m, k, C).
+  m.def("gather_offset_linear(Tensor g, Tensor idx, Tensor offset, Tensor weight) -> Tensor");
+
+  // ---- backward passes (deterministic: no floating-point atomics) ----
+  m.def("interpolate_backward(Tensor grad_out, Tensor feat, Tensor idx, Tensor weight) -> (Tensor, Tensor)");
+  m.def("edge_relu_mean_backward(Tensor grad_out, Tensor u, Tensor idx) -> Tensor");
+  m.def("gather_max_backward(Tensor grad_out, Tensor argmax, int num_rows) -> Tensor");
+  m.def("gather_offset_linear_backward(Tensor grad_out, Tensor idx, Tensor offset, Tensor weight, int num_rows) -> (Tensor, Tensor, Tensor)");
+}

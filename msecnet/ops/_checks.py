@@ -1,0 +1,62 @@
+"""Input checks shared by the ops' Python entry points. Messages name the argument, what was
+wrong and what to do, because these are the errors users see first."""
+import torch
+
+_FLOAT_DTYPES_CPU = (torch.float32, torch.float64)
+_FLOAT_DTYPES_CUDA = (torch.float32, torch.float16, torch.bfloat16, torch.float64)
+
+
+def check_points(name, points, dims=2):
+    if not isinstance(points, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(points).__name__}")
+    if points.dim() != dims or points.shape[-1] != 3:
+        want = "(n, 3)" if dims == 2 else "(B, N, 3)"
+        raise ValueError(f"{name} must have shape {want}, got {tuple(points.shape)}")
+    check_float(name, points)
+    if points.numel() and not bool(torch.isfinite(points).all()):
+        bad = (~torch.isfinite(points)).any(-1).reshape(-1).nonzero().reshape(-1)[:5].tolist()
+        raise ValueError(
+            f"{name} contains NaN or Inf coordinates (first bad rows: {bad}); "
+            "remove or repair those points first")
+
+
+def check_float(name, t):
+    allowed = _FLOAT_DTYPES_CUDA if t.is_cuda else _FLOAT_DTYPES_CPU
+    if t.dtype not in allowed:
+        names = ", ".join(str(d).replace("torch.", "") for d in allowed)
+        raise TypeError(f"{name} has dtype {t.dtype}; on {t.device.type} use one of {names}")
+
+
+def check_offsets(name, offsets, device, num_rows=None):
+    if not isinstance(offsets, torch.Tensor) or offsets.dim() != 1:
+        raise ValueError(f"{name} must be a 1-D int32 tensor of cumulative segment ends")
+    if offsets.dtype != torch.int32:
+        raise TypeError(f"{name} must be int32 (cumulative segment ends), got {offsets.dtype}")
+    if offsets.device != device:
+        raise ValueError(f"{name} is on {offsets.device} but the points are on {device}; move it")
+    if offsets.device.type == "cpu" and offsets.numel():
+        if bool((offsets[1:] < offsets[:-1]).any()) or int(offsets[0]) < 0:
+            raise ValueError(f"{name} must be non-decreasing cumulative ends, got {offsets.tolist()[:8]}")
+        if num_rows is not None and int(offsets[-1]) != num_rows:
+            raise ValueError(f"{name}[-1] = {int(offsets[-1])} must equal the number of rows ({num_rows})")
+
+
+def check_same_device(**tensors):
+    devices = {name: t.device for name, t in tensors.items()}
+    if len(set(devices.values())) > 1:
+        listed = ", ".join(f"{n} on {d}" for n, d in devices.items())
+        raise ValueError(f"all inputs must be on one device: {listed}")
+
+
+def check_index(name, idx, num_rows):
+    if not isinstance(idx, torch.Tensor) or idx.dtype != torch.int64:
+        raise TypeError(f"{name} must be an int64 tensor of row indices")
+    if idx.device.type == "cpu" and idx.numel():
+        lo, hi = int(idx.min()), int(idx.max())
+        if lo < -1 or hi >= num_rows:
+            raise IndexError(f"{name} holds indices in [{lo}, {hi}] but valid rows are -1 (none) to {num_rows - 1}")
+
+
+def dense_offsets(batch, n, device):
+    """Offsets of B equal segments of n rows, made on the device (no host sync)."""
+    return torch.arange(1, batch + 1, device=device, dtype=torch.int32) * n

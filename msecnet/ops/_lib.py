@@ -1,0 +1,38 @@
+"""Loads the compiled extension once; every op module goes through `ops()`."""
+import torch
+
+try:
+    from msecnet import _C  # noqa: F401  (loading it registers torch.ops.msecnet.*)
+    _LOAD_ERROR = None
+except ImportError as exc:  # a source checkout that was never built
+    _LOAD_ERROR = exc
+
+
+def ops():
+    if _LOAD_ERROR is not None:
+        raise RuntimeError(
+            "msecnet's compiled kernels are not available (" + str(_LOAD_ERROR) + "). "
+            "Install the package with `pip install --no-build-isolation .`, or run on the pure-PyTorch "
+            "references with msecnet.ops.set_backend('reference').")
+    return torch.ops.msecnet
+
+
+def has_cuda_kernels():
+    """True when this build of the extension contains the CUDA kernels."""
+    if _LOAD_ERROR is not None:
+        return False
+    return torch._C._dispatch_has_kernel_for_dispatch_key("msecnet::knn", "CUDA")
+
+
+def register_fake(name):
+    """torch.library.register_fake for msecnet::name, skipped when the extension is not built."""
+    def wrap(fn):
+        if _LOAD_ERROR is None:
+            torch.library.register_fake("msecnet::" + name)(fn)
+        return fn
+    return wrap
+
+
+def register_autograd(name, backward, setup_context):
+    if _LOAD_ERROR is None:
+        torch.library.register_autograd("msecnet::" + name, backward, setup_context=setup_context)

@@ -1,0 +1,145 @@
+"""Fused neighbour aggregations used by the MSECNet layers.
+
+- `edge_relu_mean(u, idx)`: the adaptive Laplacian, mean over valid neighbours of relu(u_j - u_i).
+- `gather_max(x, idx)`: max over neighbours of x_j (downsampling blocks), 0 where none is valid.
+- `gather_offset_linear(g, idx, offset, weight)`: the first layer of a PN-conv with its linear map
+  hoisted to one per-point product: W [o_ij; x_j] = W_o o_ij + (W_f x)_j = offset @ W_o.T + g[idx].
+  Invalid slots (idx -1) give zero rows.
+idx rows are neighbourhoods (int64 rows of the input, -1 = none). Backward passes are
+deterministic (no floating-point atomics).
+"""
+import torch
+
+from . import _backend, _checks
+from ._lib import ops, register_autograd, register_fake
+
+
+def _gather(x, idx):
+    valid = (idx >= 0).unsqueeze(-1)
+    return x[idx.clamp_min(0)], valid
+
+
+def edge_relu_mean_reference(u, idx):
+    nb, valid = _gather(u, idx)
+    count = valid.sum(1).clamp_min(1).to(u.dtype)
+    return (torch.relu(nb - u.unsqueeze(1)) * valid).sum(1) / count
+
+
+def gather_max_reference(x, idx):
+    nb, valid = _gather(x, idx)
+    out = nb.masked_fill(~valid, float("-inf")).amax(1)
+    return torch.where(valid.any(1), out, torch.zeros_like(out))
+
+
+def gather_offset_linear_reference(g, idx, offset, weight):
+    nb, valid = _gather(g, idx)
+    return (nb + offset @ weight.t()) * valid
+
+
+def _check_rows(name, x, idx, rows_match=False):
+    if x.dim() != 2:
+        raise ValueError(f"{name} must be (n, C), got shape {tuple(x.shape)}")
+    _checks.check_float(name, x)
+    _checks.check_same_device(**{name: x, "idx": idx})
+    if idx.dim() != 2:
+        raise ValueError(f"idx must be (m, k), got shape {tuple(idx.shape)}")
+    if rows_match and idx.shape[0] != x.shape[0]:
+        raise ValueError(f"idx has {idx.shape[0]} rows but {name} has {x.shape[0]}: one neighbourhood per row")
+    _checks.check_index("idx", idx, x.shape[0])
+
+
+def edge_relu_mean(u, idx):
+    _check_rows("u", u, idx, rows_match=True)
+    if not _backend.native():
+        return edge_relu_mean_reference(u, idx)
+    return ops().edge_relu_mean(u.contiguous(), idx.contiguous())
+
+
+def gather_max(x, idx):
+    _check_rows("x", x, idx)
+    if not _backend.native():
+        return gather_max_reference(x, idx)
+    return ops().gather_max(x.contiguous(), idx.contiguous())[0]
+
+
+def gather_offset_linear(g, idx, offset, weight):
+    _check_rows("g", g, idx)
+    if offset.shape != (*idx.shape, 3) or weight.shape != (g.shape[1], 3):
+        raise ValueError(f"offset must be (m, k, 3) and weight (C, 3); got {tuple(offset.shape)}, {tuple(weight.shape)}")
+    if not (offset.dtype == weight.dtype == g.dtype):
+        raise TypeError(f"g, offset and weight must share a dtype; got {g.dtype}, {offset.dtype}, {weight.dtype}")
+    if not _backend.native():
+        return gather_offset_linear_reference(g, idx, offset, weight)
+    return ops().gather_offset_linear(g.contiguous(), idx.contiguous(), offset.contiguous(), weight.contiguous())
+
+
+# ---- fake kernels (shapes only), for torch.compile ----
+@register_fake("edge_relu_mean")
+def _edge_relu_mean_fake(u, idx):
+    return torch.empty_like(u)
+
+
+@register_fake("edge_relu_mean_backward")
+def _edge_relu_mean_backward_fake(grad_out, u, idx):
+    return torch.empty_like(u)
+
+
+@register_fake("gather_max")
+def _gather_max_fake(x, idx):
+    shape = (idx.shape[0], x.shape[1])
+    return x.new_empty(shape), x.new_empty(shape, dtype=torch.int64)
+
+
+@register_fake("gather_max_backward")
+def _gather_max_backward_fake(grad_out, argmax, num_rows):
+    return grad_out.new_empty((num_rows, grad_out.shape[1]))
+
+
+@register_fake("gather_offset_linear")
+def _gather_offset_linear_fake(g, idx, offset, weight):
+    return g.new_empty((idx.shape[0], idx.shape[1], g.shape[1]))
+
+
+@register_fake("gather_offset_linear_backward")
+def _gather_offset_linear_backward_fake(grad_out, idx, offset, weight, num_rows):
+    return grad_out.new_empty((num_rows, grad_out.shape[2])), torch.empty_like(offset), torch.empty_like(weight)
+
+
+# ---- autograd ----
+def _edge_setup(ctx, inputs, output):
+    ctx.save_for_backward(*inputs)
+
+
+def _edge_backward(ctx, grad_out):
+    u, idx = ctx.saved_tensors
+    return ops().edge_relu_mean_backward(grad_out.contiguous(), u, idx), None
+
+
+def _max_setup(ctx, inputs, output):
+    x, _ = inputs
+    ctx.num_rows = x.shape[0]
+    ctx.save_for_backward(output[1])
+    ctx.mark_non_differentiable(output[1])
+
+
+def _max_backward(ctx, grad_out, _grad_argmax):
+    (argmax,) = ctx.saved_tensors
+    return ops().gather_max_backward(grad_out.contiguous(), argmax, ctx.num_rows), None
+
+
+def _gol_setup(ctx, inputs, output):
+    g, idx, offset, weight = inputs
+    ctx.num_rows = g.shape[0]
+    ctx.save_for_backward(idx, offset, weight)
+
+
+def _gol_backward(ctx, grad_out):
+    idx, offset, weight = ctx.saved_tensors
+    grad_g, grad_offset, grad_weight = ops().gather_offset_linear_backward(
+        grad_out.contiguous(), idx, offset, weight, ctx.num_rows)
+    return grad_g, None, grad_offset, grad_weight
+
+
+register_autograd("edge_relu_mean", _edge_backward, _edge_setup)
+register_autograd("gather_max", _max_backward, _max_setup)
+register_autograd("gather_offset_linear", _gol_backward, _gol_setup)

@@ -1,0 +1,76 @@
+"""k nearest neighbours within packed segments.
+
+Semantics: for every query row, the k reference rows of the same segment with the smallest squared
+Euclidean distance, ascending, ties to the lowest index; the query itself is neighbour 0 when the
+sets coincide. When a segment has fewer than k reference points the remaining slots hold index -1
+and distance +inf. Distances are float32 for half/bfloat16/float32 input and float64 for float64.
+No k limit and no N x N matrix: memory is bounded by the output.
+"""
+import torch
+
+from . import _backend, _checks
+from ._lib import ops, register_fake
+
+
+def _dist_dtype(dtype):
+    return torch.float64 if dtype == torch.float64 else torch.float32
+
+
+def knn_reference(query, query_offsets, ref, ref_offsets, k, chunk=4096):
+    """Pure-PyTorch kNN: exact squared distances (dx*dx + dy*dy + dz*dz), stable sort."""
+    acc = _dist_dtype(query.dtype)
+    idx = torch.full((query.shape[0], k), -1, dtype=torch.int64, device=query.device)
+    dist = torch.full((query.shape[0], k), float("inf"), dtype=acc, device=query.device)
+    q_begin, r_begin = 0, 0
+    for q_end, r_end in zip(query_offsets.tolist(), ref_offsets.tolist()):
+        r = ref[r_begin:r_end].to(acc)
+        kk = min(k, r_end - r_begin)
+        for c in range(q_begin, q_end, chunk):
+            q = query[c:min(c + chunk, q_end)].to(acc)
+            d = q[:, None, :] - r[None, :, :]
+            d2 = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
+            val, order = torch.sort(d2, dim=1, stable=True)
+            idx[c:c + q.shape[0], :kk] = order[:, :kk] + r_begin
+            dist[c:c + q.shape[0], :kk] = val[:, :kk]
+        q_begin, r_begin = q_end, r_end
+    return idx, dist
+
+
+def knn(query, query_offsets, ref, ref_offsets, k):
+    """kNN on packed segments: returns (idx (m, k) int64 global rows of `ref`, dist2 (m, k))."""
+    _checks.check_points("query", query)
+    _checks.check_points("ref", ref)
+    _checks.check_same_device(query=query, ref=ref)
+    if query.dtype != ref.dtype:
+        raise TypeError(f"query ({query.dtype}) and ref ({ref.dtype}) must have the same dtype")
+    _checks.check_offsets("query_offsets", query_offsets, query.device, query.shape[0])
+    _checks.check_offsets("ref_offsets", ref_offsets, ref.device, ref.shape[0])
+    if query_offsets.numel() != ref_offsets.numel():
+        raise ValueError(f"query_offsets has {query_offsets.numel()} segments, ref_offsets {ref_offsets.numel()}")
+    if not isinstance(k, int) or k <= 0:
+        raise ValueError(f"k must be a positive integer, got {k!r}")
+    if not _backend.native():
+        return knn_reference(query, query_offsets, ref, ref_offsets, k)
+    return ops().knn(query.contiguous(), query_offsets.contiguous(), ref.contiguous(), ref_offsets.contiguous(), k)
+
+
+def knn_dense(query, ref, k):
+    """kNN on dense batches query (B, M, 3), ref (B, N, 3): returns (idx (B, M, k) int64 local to
+    each cloud, -1 past a short cloud; dist2 (B, M, k))."""
+    _checks.check_points("query", query, dims=3)
+    _checks.check_points("ref", ref, dims=3)
+    if query.shape[0] != ref.shape[0]:
+        raise ValueError(f"query has batch {query.shape[0]} but ref has batch {ref.shape[0]}")
+    batch, m, _ = query.shape
+    n = ref.shape[1]
+    idx, dist = knn(query.reshape(-1, 3), _checks.dense_offsets(batch, m, query.device),
+                    ref.reshape(-1, 3), _checks.dense_offsets(batch, n, ref.device), k)
+    idx = idx.view(batch, m, k)
+    base = torch.arange(batch, device=idx.device).view(batch, 1, 1) * n
+    return torch.where(idx >= 0, idx - base, idx), dist.view(batch, m, k)
+
+
+@register_fake("knn")
+def _knn_fake(query, query_offsets, ref, ref_offsets, k):
+    shape = (query.shape[0], k)
+    return (query.new_empty(shape, dtype=torch.int64), query.new_empty(shape, dtype=_dist_dtype(query.dtype)))
