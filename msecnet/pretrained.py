@@ -1,0 +1,80 @@
+"""Shipped weights: `msecnet/weights/<name>.pt` (config + state dict, at most 16 MB, float16 where
+needed to fit) beside `<name>.json`, the model card (data, protocol, epochs, commit, losses, sha256
+of the .pt). `save_weights` writes both; `load_pretrained` checks the hash and builds the model."""
+import hashlib
+import json
+import os
+
+import torch
+
+WEIGHTS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "weights")
+FORMAT = "msecnet-weights-v1"
+MAX_BYTES = 16 * 1024 * 1024
+DEFAULT_NAME = "msecnet-d512-suite"
+
+
+def available():
+    """Names of the weights shipped with this installation."""
+    if not os.path.isdir(WEIGHTS_DIR):
+        return []
+    return sorted(f[:-5] for f in os.listdir(WEIGHTS_DIR) if f.endswith(".json"))
+
+
+def sha256(path):
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def save_weights(model, path, card, half=None):
+    """Write `path` (.pt) and its model card (.json beside it). `half=None` stores float16 only when
+    float32 would exceed 16 MB."""
+    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    fp32_bytes = sum(v.numel() * v.element_size() for v in state.values())
+    if half is None:
+        half = fp32_bytes > MAX_BYTES * 0.98
+    if half:
+        state = {k: v.half() if v.is_floating_point() else v for k, v in state.items()}
+    tmp = path + ".tmp"
+    torch.save({"format": FORMAT, "config": model.config.to_dict(), "state_dict": state}, tmp)
+    if os.path.getsize(tmp) > MAX_BYTES:
+        os.remove(tmp)
+        raise ValueError(f"{path}: weights would take more than 16 MB even in float16")
+    os.replace(tmp, path)
+    card = dict(card, file=os.path.basename(path), sha256=sha256(path), dtype="float16" if half else "float32")
+    with open(os.path.splitext(path)[0] + ".json", "w") as f:
+        json.dump(card, f, indent=2)
+    return card
+
+
+def load_weights(path, device="cpu"):
+    """Build the model stored in a weights file (checking the sha256 of its card when present)."""
+    from .model import MSECNet, MSECNetConfig
+
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"no weights file at {path}")
+    card_path = os.path.splitext(path)[0] + ".json"
+    card = {}
+    if os.path.isfile(card_path):
+        with open(card_path) as f:
+            card = json.load(f)
+        if card.get("sha256") and card["sha256"] != sha256(path):
+            raise RuntimeError(f"{path} does not match the sha256 in {card_path}: the file is corrupt; reinstall msecnet")
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
+        raise ValueError(f"{path} is not an msecnet weights file ({FORMAT})")
+    model = MSECNet(config=MSECNetConfig.from_dict(blob["config"]))
+    model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in blob["state_dict"].items()})
+    model.card = card
+    return model.eval().to(device)
+
+
+def load_pretrained(name=None, device="cpu"):
+    """The shipped model `name` (default: the best shipped one), in eval mode on `device`."""
+    names = available()
+    name = name or (DEFAULT_NAME if DEFAULT_NAME in names else (names[0] if names else DEFAULT_NAME))
+    if name not in names:
+        raise ValueError(f"no shipped weights named {name!r}; available: {names or 'none'}")
+    return load_weights(os.path.join(WEIGHTS_DIR, name + ".pt"), device=device)
