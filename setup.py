@@ -24,7 +24,7 @@ def want_cuda():
 
 def extension():
     sources = ["csrc/msecnet.cpp"] + sorted(glob.glob("csrc/cpu/*.cpp"))
-    cxx = ["-O3", "-g0", "-fopenmp", "-DAT_PARALLEL_OPENMP=1"]
+    cxx = ["-O3", "-g0", "-fopenmp"]
     macros = []
     if want_cuda():
         os.environ.setdefault("TORCH_CUDA_ARCH_LIST", DEFAULT_CUDA_ARCHS)
