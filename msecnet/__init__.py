@@ -1,4 +1,6 @@
 """msecnet: MSECNet surface normals for point clouds, on hand-written CPU and CUDA kernels."""
 from . import ops
+from .model import MSECNet, MSECNetConfig
+from .pretrained import load_pretrained
 
 __version__ = "0.1.0"

@@ -65,7 +65,7 @@ def load_weights(path, device="cpu"):
     blob = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
         raise ValueError(f"{path} is not an msecnet weights file ({FORMAT})")
-    model = MSECNet(config=MSECNetConfig.from_dict(blob["config"]))
+    model = MSECNet.from_config(MSECNetConfig.from_dict(blob["config"]))
     model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in blob["state_dict"].items()})
     model.card = card
     return model.eval().to(device)

@@ -13,7 +13,9 @@ def check_points(name, points, dims=2):
         want = "(n, 3)" if dims == 2 else "(B, N, 3)"
         raise ValueError(f"{name} must have shape {want}, got {tuple(points.shape)}")
     check_float(name, points)
-    if points.numel() and not bool(torch.isfinite(points).all()):
+    # On CUDA this check would cost a device->host sync per op call (a dozen per model forward), so
+    # there the entry points (estimate_normals, the training data) validate clouds once instead.
+    if not points.is_cuda and points.numel() and not bool(torch.isfinite(points).all()):
         bad = (~torch.isfinite(points)).any(-1).reshape(-1).nonzero().reshape(-1)[:5].tolist()
         raise ValueError(
             f"{name} contains NaN or Inf coordinates (first bad rows: {bad}); "

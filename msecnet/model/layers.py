@@ -1,0 +1,239 @@
+"""Building blocks of MSECNet (MSECNET.md §2-3), channel-last on flattened point rows.
+
+Features travel as (B*N, C) tensors whose rows are the points of B equal-sized clouds; neighbour
+indices are global rows of that flattening, so the fused ops of `msecnet.ops` apply directly and
+every BatchNorm sees all (point[, neighbour]) entries, as the plain implementation's does.
+Coordinates stay in the parameters' dtype (fp32 under autocast); only features become half.
+"""
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from msecnet import ops
+
+# Neighbourhoods whose points all coincide have a zero radius: their offsets are defined as zero.
+_RADIUS_EPS = 1e-12
+
+
+class Neighbourhood(NamedTuple):
+    """k neighbours of every query row: `idx` (B*M, k) global rows of the reference cloud and the
+    normalised offsets (B*M, k, 3) ô_ij = (p_j - p_i) / max_j' |p_j' - p_i|."""
+    idx: torch.Tensor
+    offset: torch.Tensor
+
+
+class Interpolation(NamedTuple):
+    """3-NN inverse-distance interpolation from a reference cloud onto query rows."""
+    idx: torch.Tensor     # (B*M, k) global reference rows
+    weight: torch.Tensor  # (B*M, k), fp32
+
+    def __call__(self, feat):
+        return ops.interpolate(feat, self.idx, self.weight.to(feat.dtype))
+
+
+def _global_rows(idx, n):
+    """Local indices (B, M, k) into clouds of n points -> global rows (B*M, k) of the flattening."""
+    batch, m, k = idx.shape
+    base = torch.arange(batch, device=idx.device).view(batch, 1, 1) * n
+    return (idx + base).view(batch * m, k)
+
+
+def knn_rows(query_xyz, ref_xyz, k):
+    """k nearest reference points (self included) of every query point as global rows (B*M, k').
+    k' = min(k, N): a cloud smaller than k contributes all its points, so no slot is ever empty."""
+    k = min(k, ref_xyz.shape[1])
+    idx, dist2 = ops.knn_dense(query_xyz, ref_xyz, k)
+    return _global_rows(idx, ref_xyz.shape[1]), dist2
+
+
+def neighbourhood(query_xyz, ref_xyz, rows):
+    """Normalised offsets for neighbour rows (B*M, k) of `ref_xyz` around each query point."""
+    rel = ref_xyz.reshape(-1, 3)[rows] - query_xyz.reshape(-1, 1, 3)
+    radius = torch.linalg.vector_norm(rel, dim=-1).amax(-1, keepdim=True)
+    return Neighbourhood(rows, rel / radius.clamp_min(_RADIUS_EPS).unsqueeze(-1))
+
+
+def interpolation(query_xyz, ref_xyz, k=3):
+    rows, dist2 = knn_rows(query_xyz, ref_xyz, k)
+    return Interpolation(rows, ops.inverse_distance_weights(dist2).reshape(rows.shape))
+
+
+class LBR(nn.Module):
+    """Linear -> BatchNorm1d -> ReLU (leaky when negative_slope > 0) on (..., C) features, the
+    BatchNorm taken over all leading entries."""
+
+    def __init__(self, c_in, c_out, negative_slope=0.0):
+        super().__init__()
+        self.linear = nn.Linear(c_in, c_out)
+        self.bn = nn.BatchNorm1d(c_out)
+        self.negative_slope = negative_slope
+
+    def forward(self, x):
+        lead = x.shape[:-1]
+        y = self.bn(self.linear(x.reshape(-1, x.shape[-1])))
+        y = F.leaky_relu(y, self.negative_slope) if self.negative_slope else F.relu(y)
+        return y.view(*lead, -1)
+
+
+class PNConv(nn.Module):
+    """PN-conv: max over neighbours j of two Linear+BN+ReLU layers on [ô_ij, x_j].
+
+    The first Linear is hoisted: W [ô; x_j] + b = W_o ô + (W_f x + b)_j, so the C_in-wide product
+    runs once per point and `gather_offset_linear` builds the per-neighbour rows. The parameter
+    stays one nn.Linear(3 + c_in, c_out) (offset columns first) as in the plain layer."""
+
+    def __init__(self, c_in, c_out):
+        super().__init__()
+        self.first = nn.Linear(3 + c_in, c_out)
+        self.bn1 = nn.BatchNorm1d(c_out)
+        self.second = nn.Linear(c_out, c_out)
+        self.bn2 = nn.BatchNorm1d(c_out)
+
+    def forward(self, x, nb):
+        """x: (n, c_in) rows that nb.idx points into, or None for the offsets-only first layer."""
+        w_offset = self.first.weight[:, :3]
+        if x is None:
+            h = F.linear(nb.offset, w_offset, self.first.bias)
+        else:
+            g = F.linear(x, self.first.weight[:, 3:], self.first.bias)
+            h = ops.gather_offset_linear(g, nb.idx, nb.offset.to(g.dtype), w_offset.to(g.dtype))
+        m, k, c = h.shape
+        h = F.relu(self.bn1(h.reshape(m * k, c)))
+        h = F.relu(self.bn2(self.second(h)))
+        return h.view(m, k, c).amax(1)
+
+
+class ResidualBlock(nn.Module):
+    """x + LBR(c/r -> c)(PN-conv(c/r -> c/r)(LBR(c -> c/r)(x))), no activation after the add."""
+
+    def __init__(self, channels, bottleneck_ratio):
+        super().__init__()
+        mid = channels // bottleneck_ratio
+        self.reduce = LBR(channels, mid)
+        self.conv = PNConv(mid, mid)
+        self.expand = LBR(mid, channels)
+
+    def forward(self, x, nb):
+        return x + self.expand(self.conv(self.reduce(x), nb))
+
+
+class Downsample(nn.Module):
+    """Max-pool [ô, x_j] over each sampled point's neighbours among the dense points, then LBR.
+    The feature part of the max is `gather_max`; the 3 offset channels are pooled directly."""
+
+    def __init__(self, c_in, c_out):
+        super().__init__()
+        self.lbr = LBR(3 + c_in, c_out)
+
+    def forward(self, x, nb):
+        pooled = torch.cat([nb.offset.amax(1).to(x.dtype), ops.gather_max(x, nb.idx)], dim=1)
+        return self.lbr(pooled)
+
+
+class Upsample(nn.Module):
+    """U-Net decoder step: LBR([skip, interpolated coarse features])."""
+
+    def __init__(self, c_coarse, c_skip, c_out):
+        super().__init__()
+        self.lbr = LBR(c_skip + c_coarse, c_out)
+
+    def forward(self, coarse, skip, interp):
+        up = interp(coarse)
+        return self.lbr(torch.cat([skip, up.to(skip.dtype)], dim=1))
+
+
+class EdgeConv(nn.Module):
+    """DGCNN's EdgeConv: max over neighbours j of LeakyReLU(BN(W [x_i, x_j - x_i] + b)).
+    Hoisted like PN-conv: W [x_i; x_j - x_i] = (W_a - W_b) x_i + (W_b x)_j, one product per point."""
+
+    def __init__(self, c_in, c_out, negative_slope=0.2):
+        super().__init__()
+        self.linear = nn.Linear(2 * c_in, c_out)
+        self.bn = nn.BatchNorm1d(c_out)
+        self.negative_slope = negative_slope
+
+    def forward(self, x, rows):
+        c_in = x.shape[1]
+        w_centre, w_diff = self.linear.weight[:, :c_in], self.linear.weight[:, c_in:]
+        centre = F.linear(x, w_centre - w_diff, self.linear.bias)
+        h = F.linear(x, w_diff)[rows] + centre.unsqueeze(1)
+        m, k, c = h.shape
+        h = F.leaky_relu(self.bn(h.reshape(m * k, c)), self.negative_slope)
+        return h.view(m, k, c).amax(1)
+
+
+def feature_knn_rows(x, batch, k):
+    """k nearest rows in feature space within each cloud (DGCNN's dynamic graph), self included,
+    as global rows (B*N, k). Dense pairwise distances: the point ops are 3-D only."""
+    n = x.shape[0] // batch
+    k = min(k, n)
+    with torch.no_grad():
+        f = x.detach().float().view(batch, n, -1)
+        sq = (f * f).sum(-1)
+        dist = sq.unsqueeze(2) + sq.unsqueeze(1) - 2.0 * f @ f.transpose(1, 2)
+        idx = dist.topk(k, dim=-1, largest=False).indices
+    return _global_rows(idx, n)
+
+
+# ---- MSEC stream (MSECNET.md §3) ----
+
+class MultiScaleFusion(nn.Module):
+    """f^ms = residual + β(α(φ(f))): φ = LBR(c_in -> d), α = PN-conv(d -> d) over the msec
+    neighbourhood (space transformation), β = 3 x LBR(d -> d) (channel transformation). The
+    residual is a separate LBR(c_in -> d) of the input ("separate", the authors' implementation)
+    or φ's output ("fused", the paper's Eq. 4)."""
+
+    def __init__(self, c_in, d, space=True, channel=True, residual="separate"):
+        super().__init__()
+        self.phi = LBR(c_in, d)
+        self.alpha = PNConv(d, d) if space else None
+        self.beta = nn.Sequential(LBR(d, d), LBR(d, d), LBR(d, d)) if channel else None
+        self.align = LBR(c_in, d) if residual == "separate" else None
+
+    def forward(self, f, nb):
+        fused = self.phi(f)
+        h = fused
+        if self.alpha is not None:
+            h = self.alpha(h, nb)
+        if self.beta is not None:
+            h = self.beta(h)
+        return (self.align(f) if self.align is not None else fused) + h
+
+
+class AdaptiveLaplacian(nn.Module):
+    """e = φ(mean_j ReLU(u_j - u_i)), u = θ(f): θ acts before the difference (θ is linear), so it
+    is one dense product and the neighbour part is the fused `edge_relu_mean`."""
+
+    def __init__(self, d):
+        super().__init__()
+        self.theta = nn.Linear(d, d)
+        self.varphi = LBR(d, d)
+
+    def forward(self, f, rows):
+        return self.varphi(ops.edge_relu_mean(self.theta(f), rows))
+
+
+class RawLaplacian(nn.Module):
+    """Ablation "w/o adaptability": the umbrella operator mean_j (f_j - f_i), no parameters."""
+
+    def forward(self, f, rows):
+        weight = torch.full(rows.shape, 1.0 / rows.shape[1], dtype=f.dtype, device=f.device)
+        return ops.interpolate(f, rows, weight) - f
+
+
+class EdgeConditioning(nn.Module):
+    """f^cond = f^b + γ([f^b, e]) ("full"); γ(e) only inside ("no_condition", Table 2 "w/o
+    conditioning"); or γ(e) alone with no f^b anywhere ("edge_only")."""
+
+    def __init__(self, d_backbone, d_edge, mode="full"):
+        super().__init__()
+        self.mode = mode
+        self.gamma = LBR(d_edge + (d_backbone if mode == "full" else 0), d_backbone)
+
+    def forward(self, fb, e):
+        if self.mode == "edge_only":
+            return self.gamma(e)
+        inside = torch.cat([fb, e.to(fb.dtype)], dim=1) if self.mode == "full" else e
+        return fb + self.gamma(inside)

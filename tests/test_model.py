@@ -1,0 +1,233 @@
+"""MSECNet model: parameter counts, layer algebra, every ablation's shapes, loss, determinism, and
+the native ops backend against the pure-PyTorch references on the same weights."""
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from msecnet import ops
+from msecnet.model import MSECNet, MSECNetConfig, normal_loss
+from msecnet.model.layers import EdgeConv, PNConv, knn_rows, neighbourhood
+from msecnet.ops import _lib
+
+_NATIVE_OPS = ("fps", "knn", "interpolate", "interpolate_backward", "edge_relu_mean", "edge_relu_mean_backward",
+               "gather_max", "gather_max_backward", "gather_offset_linear", "gather_offset_linear_backward")
+PARTS = ("encoder", "decoder", "fusion", "laplacian", "conditioning", "head")
+ABLATIONS = [
+    {}, {"num_scales": 1}, {"num_scales": 2}, {"num_scales": 3}, {"interpolation": "gradual"},
+    {"transform": "space"}, {"transform": "channel"}, {"laplacian": "raw"}, {"conditioning": "edge_only"},
+    {"conditioning": "no_condition"}, {"msec_stream": False}, {"fusion_residual": "fused"},
+    {"backbone": "dgcnn"}, {"backbone": "dgcnn", "num_scales": 2},
+]
+
+
+def _native_missing(device_type="cpu"):
+    """Why the compiled kernels cannot run on this device type, or None when they can."""
+    if _lib._LOAD_ERROR is not None:
+        return f"msecnet's compiled kernels are not built ({_lib._LOAD_ERROR})"
+    for op in _NATIVE_OPS:
+        if not torch._C._dispatch_has_kernel_for_dispatch_key(f"msecnet::{op}", device_type.upper()):
+            return f"msecnet::{op} has no {device_type} kernel in this build"
+    return None
+
+
+@pytest.fixture(autouse=True)
+def fastest_backend():
+    """The model tests run on the kernels where they are built, else on the references."""
+    with ops.use_backend("reference" if _native_missing() else "native"):
+        yield
+
+
+def _count(module):
+    return 0 if module is None else sum(p.numel() for p in module.parameters() if p.requires_grad)
+
+
+def _patches(batch, n, seed=0, dtype=torch.float32):
+    g = torch.Generator().manual_seed(seed)
+    xyz = torch.randn(batch, n, 3, generator=g, dtype=dtype)
+    xyz = xyz - xyz[:, :1]
+    return xyz / torch.linalg.vector_norm(xyz, dim=-1).amax(1).view(batch, 1, 1)
+
+
+@pytest.mark.parametrize("d_fused,total", [(256, 1_921_859), (512, 3_829_571), (1024, 10_397_507)])
+def test_parameter_count_matches_the_paper(d_fused, total):
+    assert _count(MSECNet(d_fused)) == total
+
+
+def test_parameter_breakdown_at_1024():
+    model = MSECNet(1024)
+    assert {p: _count(getattr(model, p)) for p in PARTS} == {
+        "encoder": 625_856, "decoder": 271_872, "fusion": 7_233_536, "laplacian": 2_101_248,
+        "conditioning": 147_840, "head": 17_155}
+
+
+def test_ablation_parameter_counts():
+    backbone_and_head = 625_856 + 271_872 + 17_155
+    assert _count(MSECNet(1024, msec_stream=False)) == backbone_and_head
+    assert _count(MSECNet(1024, laplacian="raw").laplacian) == 0
+    edge_only = MSECNet(1024, conditioning="edge_only")
+    assert edge_only.decoder is None and _count(edge_only.conditioning) == 1024 * 128 + 3 * 128
+    assert _count(MSECNet(1024, interpolation="gradual")) == 10_397_507  # same widths, other features
+    fused = MSECNet(1024, fusion_residual="fused").fusion
+    assert _count(fused) == 7_233_536 - (960 * 1024 + 3 * 1024)
+
+
+def test_config_round_trip_and_errors():
+    cfg = MSECNetConfig(d_fused=512, num_scales=2, transform="space")
+    assert MSECNetConfig.from_dict(cfg.to_dict()) == cfg
+    model = MSECNet.from_config(cfg.to_dict())
+    assert model.config == cfg and _count(model) == _count(MSECNet(512, num_scales=2, transform="space"))
+    with pytest.raises(ValueError, match="unknown MSECNet config keys"):
+        MSECNetConfig.from_dict({**cfg.to_dict(), "width": 3})
+    with pytest.raises(ValueError, match="transform"):
+        MSECNet(256, transform="both")
+    with pytest.raises(ValueError, match="num_scales"):
+        MSECNet(256, num_scales=5)
+    with pytest.raises(ValueError, match="gradual"):
+        MSECNet(256, backbone="dgcnn", interpolation="gradual")
+    with pytest.raises(ValueError, match="edge_only"):
+        MSECNet(256, conditioning="edge_only", interpolation="gradual")
+
+
+def test_bad_input_is_rejected_clearly():
+    model = MSECNet(256).eval()
+    with pytest.raises(ValueError, match=r"\(B, N, 3\)"):
+        model(torch.zeros(16, 3))
+    with pytest.raises(ValueError, match="at least 8 points"):
+        model(torch.zeros(1, 5, 3))
+    with pytest.raises(ValueError, match="NaN"):
+        model(torch.full((1, 16, 3), float("nan")))
+
+
+def test_normalised_offsets_and_duplicate_guard():
+    xyz = _patches(2, 40, seed=1)
+    xyz[1] = 0.25  # one patch whose points all coincide
+    nb = neighbourhood(xyz, xyz, knn_rows(xyz, xyz, 9)[0])
+    radius = torch.linalg.vector_norm(nb.offset, dim=-1)
+    assert torch.allclose(radius[:40].amax(1), torch.ones(40))
+    assert torch.equal(nb.idx[:40, 0], torch.arange(40))  # the query itself is neighbour 0
+    assert torch.equal(nb.offset[40:], torch.zeros_like(nb.offset[40:]))
+
+
+def _plain_pnconv(conv, x, nb):
+    """PN-conv as written in the paper: per-neighbour concatenation, no hoisting."""
+    parts = [nb.offset] if x is None else [nb.offset, x[nb.idx]]
+    h = conv.first(torch.cat(parts, dim=-1))
+    m, k, c = h.shape
+    h = F.relu(conv.bn1(h.reshape(m * k, c)))
+    return F.relu(conv.bn2(conv.second(h))).view(m, k, c).amax(1)
+
+
+@pytest.mark.parametrize("c_in", [0, 5])
+def test_hoisted_pnconv_equals_the_plain_layer(c_in):
+    torch.manual_seed(2)
+    xyz = _patches(2, 30, seed=2, dtype=torch.float64)
+    nb = neighbourhood(xyz, xyz, knn_rows(xyz, xyz, 7)[0])
+    conv = PNConv(c_in, 6).double()
+    x = torch.randn(60, c_in, dtype=torch.float64) if c_in else None
+    torch.testing.assert_close(conv(x, nb), _plain_pnconv(conv, x, nb))
+
+
+def test_hoisted_edgeconv_equals_the_plain_layer():
+    torch.manual_seed(3)
+    conv = EdgeConv(4, 5).double()
+    x = torch.randn(50, 4, dtype=torch.float64)
+    rows = torch.randint(0, 50, (50, 6))
+    edge = torch.cat([x.unsqueeze(1).expand(-1, 6, -1), x[rows] - x.unsqueeze(1)], dim=-1)
+    h = F.leaky_relu(conv.bn(conv.linear(edge).reshape(300, 5)), 0.2).view(50, 6, 5).amax(1)
+    torch.testing.assert_close(conv(x, rows), h)
+
+
+@pytest.mark.parametrize("options", ABLATIONS, ids=lambda o: ",".join(f"{k}={v}" for k, v in o.items()) or "default")
+def test_every_configuration_runs_forward_and_backward(options):
+    torch.manual_seed(4)
+    model = MSECNet(256, **options)
+    pred = model(_patches(2, 24, seed=4))  # 24 -> 12 -> 6 -> 3 points: k is clamped below level 0
+    assert pred.shape == (2, 24, 3) and bool(torch.isfinite(pred).all())
+    normal_loss(pred, F.normalize(torch.randn(2, 24, 3), dim=-1)).backward()
+    for name, p in model.named_parameters():
+        assert p.grad is not None and bool(torch.isfinite(p.grad).all()), name
+
+
+def test_duplicate_points_give_finite_normals():
+    xyz = _patches(2, 32, seed=5)
+    xyz[0, 10:] = xyz[0, 3]
+    xyz[1] = 0.0
+    pred = MSECNet(256).eval()(xyz)
+    assert bool(torch.isfinite(pred).all())
+
+
+def test_eval_mode_is_deterministic():
+    torch.manual_seed(6)
+    model = MSECNet(256).eval()
+    xyz = _patches(3, 36, seed=6)
+    with torch.no_grad():
+        assert torch.equal(model(xyz), model(xyz))
+
+
+def test_loss_equals_a_direct_numpy_computation():
+    g = torch.Generator().manual_seed(7)
+    pred = torch.randn(3, 11, 3, generator=g, dtype=torch.float64)
+    target = F.normalize(torch.randn(3, 11, 3, generator=g, dtype=torch.float64), dim=-1)
+    p, t = pred.numpy().reshape(-1, 3), target.numpy().reshape(-1, 3)
+    reg = np.minimum(((p - t) ** 2).sum(1), ((p + t) ** 2).sum(1)).mean()
+    sin = np.linalg.norm(np.cross(p, t), axis=1).mean()
+    total, reg_t, sin_t = normal_loss(pred, target, return_terms=True)
+    np.testing.assert_allclose([total.item(), reg_t.item(), sin_t.item()], [reg + sin, reg, sin], rtol=1e-12)
+    # sign-invariant, and its gradient stays finite at an exact prediction (zero cross product)
+    exact = target.clone().requires_grad_()
+    loss = normal_loss(-exact, target)
+    loss.backward()
+    assert loss.item() == pytest.approx(0.0, abs=1e-12) and bool(torch.isfinite(exact.grad).all())
+    with pytest.raises(ValueError, match="same shape|one shape"):
+        normal_loss(pred, target[:, :5])
+
+
+def _run(model, xyz, target):
+    model.zero_grad(set_to_none=True)
+    pred = model(xyz)
+    normal_loss(pred, target).backward()
+    return pred.detach(), {n: p.grad.detach().clone() for n, p in model.named_parameters()}
+
+
+def _assert_rel_close(a, b, name):
+    scale = float(b.abs().max()) or 1.0
+    torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4 * scale, msg=lambda m: f"{name}: {m}")
+
+
+@pytest.mark.parametrize("backbone", ["pointnet2", "dgcnn"])
+def test_native_backend_equals_reference(device, backbone):
+    why = _native_missing(device.type)
+    if why:
+        pytest.skip(why)
+    torch.manual_seed(8)
+    model = MSECNet(256, backbone=backbone, dropout=0.0).to(device)  # train-mode BN, no random mask
+    xyz = _patches(2, 96, seed=8).to(device)
+    target = F.normalize(torch.randn(2, 96, 3), dim=-1).to(device)
+    with ops.use_backend("native"):
+        pred_n, grads_n = _run(model, xyz, target)
+    with ops.use_backend("reference"):
+        pred_r, grads_r = _run(model, xyz, target)
+    _assert_rel_close(pred_n, pred_r, "output")
+    for name in grads_r:
+        _assert_rel_close(grads_n[name], grads_r[name], name)
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_autocast_on_cuda(dtype):
+    if not torch.cuda.is_available() or _native_missing("cuda"):
+        pytest.skip("needs a GPU and msecnet's CUDA kernels")
+    torch.manual_seed(9)
+    model = MSECNet(256).cuda().eval()
+    xyz = _patches(4, 700, seed=9).cuda()
+    with torch.no_grad():
+        full = model(xyz)
+        with torch.autocast("cuda", dtype=dtype):
+            half = model(xyz)
+    assert half.dtype == dtype
+    assert float((half.float() - full).norm() / full.norm()) < 0.1
+    model.train()
+    with torch.autocast("cuda", dtype=dtype):
+        loss = normal_loss(model(xyz), F.normalize(torch.randn_like(xyz), dim=-1))
+    loss.backward()
+    assert all(bool(torch.isfinite(p.grad).all()) for p in model.parameters())
