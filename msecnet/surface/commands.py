@@ -1,0 +1,140 @@
+"""`msecnet orient`, `msecnet reconstruct` and `msecnet render`."""
+import os
+import time
+
+import numpy as np
+
+from msecnet.io import read_point_cloud, read_text_array, write_point_cloud
+
+from .orient import orient_normals
+
+
+def add_commands(subparsers):
+    p = subparsers.add_parser(
+        "orient", help="make unoriented normals consistent and outward (MST propagation, Hoppe 1992)",
+        description="Orient normals consistently (minimum spanning tree over the kNN graph, one seed per "
+                    "connected component at an extreme point, oriented outward), or towards a scanner "
+                    "position with --viewpoint.")
+    _cloud_arguments(p)
+    p.add_argument("-o", "--output", required=True, help="oriented cloud to write (.ply, .xyz + .normals, .txt, .npy, .npz)")
+    p.add_argument("--viewpoint", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                   help="scanner position: turn every normal to face it instead of propagating")
+    p.add_argument("--overwrite", action="store_true", help="replace OUTPUT if it exists")
+    p.set_defaults(func=run_orient)
+
+    p = subparsers.add_parser(
+        "reconstruct", help="Poisson surface reconstruction of an oriented cloud (needs msecnet[recon])",
+        description="Screened Poisson reconstruction through Open3D (pip install msecnet[recon]).")
+    _cloud_arguments(p)
+    p.add_argument("-o", "--output", required=True, help="mesh to write (.ply)")
+    p.add_argument("--depth", type=int, default=9, help="octree depth (default 9, as in the MSECNet paper)")
+    p.add_argument("--trim", type=float, default=0.0, metavar="Q",
+                   help="drop vertices whose density is below this quantile (e.g. 0.05) to cut membranes "
+                        "over holes and open borders (default 0: keep all)")
+    p.add_argument("--orient", action="store_true", help="orient the normals first (they come unoriented)")
+    p.add_argument("--overwrite", action="store_true", help="replace OUTPUT if it exists")
+    p.set_defaults(func=run_reconstruct)
+
+    p = subparsers.add_parser(
+        "render", help="PNG of a cloud coloured by normal, of its angle error, or of a mesh (needs msecnet[viz])",
+        description="Write a PNG: the cloud coloured by normal direction; with --ground-truth, the per-point "
+                    "angle error; with --mesh, the shaded mesh.")
+    p.add_argument("input", help="cloud with normals, or a mesh with --mesh")
+    p.add_argument("--normals", metavar="FILE", help="normals for INPUT (one row per point) if INPUT has none")
+    p.add_argument("-o", "--output", required=True, help="PNG to write")
+    p.add_argument("--ground-truth", metavar="FILE", help="reference normals: draw the angle error against them")
+    p.add_argument("--oriented-error", action="store_true", help="count sign flips as error (default: unoriented)")
+    p.add_argument("--max-error", type=float, default=60.0, help="degrees at the top of the colour scale (default 60)")
+    p.add_argument("--mesh", action="store_true", help="INPUT is a triangle mesh")
+    p.add_argument("--up", choices=("x", "y", "z"), default="y", help="axis drawn vertical (default y, as in PCPNet)")
+    p.add_argument("--title", help="picture title")
+    p.set_defaults(func=run_render)
+
+
+def _cloud_arguments(p):
+    p.add_argument("input", help="cloud with normals (PLY with nx ny nz, .xyz with a sibling .normals, ...)")
+    p.add_argument("--normals", metavar="FILE", help="normals for INPUT, one row per point, if INPUT has none")
+    p.add_argument("-k", type=int, default=10, help="neighbours per point in the orientation graph (default 10)")
+
+
+def read_normals(path, num_points):
+    """Normals from a cloud file that has them or from a plain table of 3 columns (.normals)."""
+    ext = os.path.splitext(path)[1].lower()
+    if ext in (".ply", ".npy", ".npz"):
+        _, normals = read_point_cloud(path)
+        if normals is None:
+            raise ValueError(f"{path} holds no normals")
+    else:
+        normals = read_text_array(path, ncols=3)
+    if len(normals) != num_points:
+        raise ValueError(f"{path} has {len(normals)} normals but the cloud has {num_points} points")
+    return normals
+
+
+def _read_cloud_with_normals(args):
+    points, normals = read_point_cloud(args.input)
+    if args.normals:
+        normals = read_normals(args.normals, len(points))
+    if normals is None:
+        raise ValueError(f"{args.input} has no normals; pass --normals FILE, or estimate them first "
+                         "with `msecnet predict`")
+    return points, normals
+
+
+def _check_output(args):
+    """Refuse a bad output path before any work is done."""
+    if os.path.abspath(args.output) in (os.path.abspath(args.input), os.path.abspath(args.normals or args.input)):
+        raise ValueError(f"the output {args.output} is an input file; choose another output path")
+    if os.path.exists(args.output) and not getattr(args, "overwrite", True):
+        raise FileExistsError(f"{args.output} already exists; pass --overwrite to replace it")
+
+
+def run_orient(args):
+    _check_output(args)
+    points, normals = _read_cloud_with_normals(args)
+    start = time.perf_counter()
+    oriented = orient_normals(points, normals, k=args.k, viewpoint=args.viewpoint)
+    seconds = time.perf_counter() - start
+    write_point_cloud(args.output, points, oriented, overwrite=args.overwrite)
+    flipped = int((np.einsum("ij,ij->i", oriented, normals) < 0).sum())
+    print(f"oriented {len(points):,} normals in {seconds:.2f} s ({flipped:,} flipped) -> {args.output}")
+
+
+def run_reconstruct(args):
+    from .reconstruct import open3d_module, poisson_reconstruct, write_mesh
+
+    _check_output(args)
+    open3d_module()  # fail on a missing extra before any work
+    points, normals = _read_cloud_with_normals(args)
+    if args.orient:
+        normals = orient_normals(points, normals, k=args.k)
+    start = time.perf_counter()
+    vertices, faces, _ = poisson_reconstruct(points, normals, depth=args.depth, trim_quantile=args.trim)
+    seconds = time.perf_counter() - start
+    write_mesh(args.output, vertices, faces, overwrite=args.overwrite)
+    print(f"Poisson depth {args.depth}: {len(vertices):,} vertices, {len(faces):,} triangles in "
+          f"{seconds:.1f} s -> {args.output}")
+
+
+def run_render(args):
+    from . import render
+
+    if os.path.splitext(args.output)[1].lower() != ".png":
+        raise ValueError(f"{args.output}: render writes PNG; name the output *.png")
+    _check_output(args)
+    render.pyplot()  # fail on a missing extra before reading anything
+    if args.mesh:
+        from .reconstruct import read_mesh
+
+        vertices, faces = read_mesh(args.input)
+        render.render_mesh(args.output, vertices, faces, title=args.title, up=args.up)
+    else:
+        points, normals = _read_cloud_with_normals(args)
+        if args.ground_truth:
+            reference = read_normals(args.ground_truth, len(points))
+            rmse = render.render_error(args.output, points, normals, reference, oriented=args.oriented_error,
+                                       title=args.title, up=args.up, vmax=args.max_error)
+            print(f"angle error RMSE {rmse:.2f} degrees")
+        else:
+            render.render_normals(args.output, points, normals, title=args.title, up=args.up)
+    print(f"wrote {args.output}")

@@ -1,0 +1,99 @@
+"""Screened Poisson surface reconstruction (Kazhdan & Hoppe 2013) through Open3D, an optional extra.
+
+Poisson needs consistently oriented normals: run `orient_normals` first when they come from an
+unoriented estimator such as MSECNet. Depth 9 is the setting of the MSECNet paper's experiments.
+"""
+import os
+
+import numpy as np
+
+from msecnet.io import CloudFormatError, _ply_vertex_arrays, atomic_write, read_ply
+
+from .orient import _as_numpy
+
+INSTALL_HINT = "Poisson reconstruction needs Open3D: install it with `pip install msecnet[recon]`"
+
+
+def open3d_module():
+    """Open3D, imported on first use so that the rest of msecnet works without it."""
+    try:
+        import open3d
+    except ImportError as exc:
+        raise RuntimeError(f"{INSTALL_HINT} (import failed: {exc})") from exc
+    return open3d
+
+
+def poisson_reconstruct(points, normals, depth=9, trim_quantile=0.0, scale=1.1, linear_fit=False):
+    """Mesh the oriented cloud: returns (vertices (v, 3) float64, faces (f, 3) int64, densities (v,)).
+
+    trim_quantile: drop the vertices whose Poisson density (how many samples supported them) is
+    below this quantile, with their faces; 0.05-0.1 removes the membranes Poisson stretches over
+    holes and open borders.
+    """
+    pts, nrm = _as_numpy("points", points), _as_numpy("normals", normals)
+    if pts.shape != nrm.shape:
+        raise ValueError(f"points {pts.shape} and normals {nrm.shape} must have the same shape (n, 3)")
+    if not isinstance(depth, int) or not 1 <= depth <= 16:
+        raise ValueError(f"depth must be an integer octree depth in [1, 16], got {depth!r}")
+    if not 0.0 <= trim_quantile < 1.0:
+        raise ValueError(f"trim_quantile must be in [0, 1), got {trim_quantile!r}")
+    o3d = open3d_module()
+    cloud = o3d.geometry.PointCloud()
+    cloud.points = o3d.utility.Vector3dVector(pts)
+    cloud.normals = o3d.utility.Vector3dVector(nrm)
+    mesh, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+        cloud, depth=depth, scale=scale, linear_fit=linear_fit)
+    densities = np.asarray(densities)
+    if trim_quantile > 0 and len(densities):
+        low = densities < np.quantile(densities, trim_quantile)
+        mesh.remove_vertices_by_mask(low)
+        densities = densities[~low]
+    return np.asarray(mesh.vertices), np.asarray(mesh.triangles, dtype=np.int64), densities
+
+
+def write_mesh(path, vertices, faces, overwrite=False):
+    """Write a triangle mesh as binary PLY (float32 vertices, int32 triangles), atomically and
+    refusing to replace an existing file unless `overwrite=True`, like msecnet.io's writers."""
+    vertices = np.ascontiguousarray(vertices, dtype="<f4")
+    faces = np.asarray(faces)
+    if os.path.splitext(os.fspath(path))[1].lower() != ".ply":
+        raise ValueError(f"{path}: meshes are written as PLY; name the output *.ply")
+    records = np.empty(len(faces), dtype=[("n", "u1"), ("v", "<i4", (3,))])
+    records["n"], records["v"] = 3, faces
+    header = (f"ply\nformat binary_little_endian 1.0\ncomment written by msecnet\n"
+              f"element vertex {len(vertices)}\nproperty float x\nproperty float y\nproperty float z\n"
+              f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n")
+
+    def write(f):
+        f.write(header.encode("ascii"))
+        f.write(vertices.tobytes())
+        f.write(records.tobytes())
+
+    atomic_write(path, write, overwrite=overwrite)
+
+
+def read_mesh(path):
+    """Read a triangle mesh: returns (vertices (v, 3) float64, faces (f, 3) int64). PLY is read by
+    msecnet.io; other formats (OBJ, OFF, STL...) through Open3D."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no such file")
+    if path.lower().endswith(".ply"):
+        data = read_ply(path)
+        vertices, _ = _ply_vertex_arrays(path, data)
+        lists = data.get("face", {}).get("vertex_indices", data.get("face", {}).get("vertex_index", []))
+        try:
+            faces = np.asarray(lists, dtype=np.int64).reshape(-1, 3) if len(lists) else np.zeros((0, 3), np.int64)
+        except ValueError:  # ragged lists: polygons with other than 3 corners
+            faces = None
+        if faces is None or (len(lists) and np.asarray(lists[0]).size != 3):
+            raise CloudFormatError(f"{path}: only triangle meshes are supported (found polygons)")
+    else:
+        o3d = open3d_module()
+        mesh = o3d.io.read_triangle_mesh(path)
+        vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.triangles, dtype=np.int64)
+    if len(faces) == 0:
+        raise CloudFormatError(f"{path} holds no triangles (unreadable, or a point cloud rather than a mesh)")
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise CloudFormatError(f"{path}: faces refer to vertices outside [0, {len(vertices) - 1}]")
+    return vertices, faces

@@ -1,0 +1,208 @@
+"""Normal orientation, Poisson reconstruction and rendering (msecnet.surface)."""
+import os
+import sys
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial import ConvexHull, cKDTree
+
+from msecnet import cli
+from msecnet.io import read_pcpnet_shape, read_point_cloud, write_point_cloud
+from msecnet.ops import use_backend
+from msecnet.surface import orient_normals, poisson_reconstruct, read_mesh, write_mesh
+from msecnet.surface.render import cluster_vertices
+
+
+@pytest.fixture(autouse=True)
+def reference_knn():
+    """Small clouds run kNN on the pure-PyTorch reference: these tests check orientation, and the
+    kernels are checked against the reference elsewhere."""
+    with use_backend("reference"):
+        yield
+
+
+def sphere(n, rng, centre=(0.0, 0.0, 0.0), radius=1.0):
+    normals = rng.normal(size=(n, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    return np.asarray(centre) + radius * normals, normals
+
+
+def torus(n, rng, big=1.0, small=0.35):
+    # Area-uniform samples: the surface element grows with the distance from the axis.
+    u = rng.uniform(0, 2 * np.pi, 4 * n)
+    v = rng.uniform(0, 2 * np.pi, 4 * n)
+    keep = rng.uniform(0, big + small, 4 * n) < big + small * np.cos(v)
+    u, v = u[keep][:n], v[keep][:n]
+    normals = np.stack([np.cos(v) * np.cos(u), np.cos(v) * np.sin(u), np.sin(v)], 1)
+    centre = np.stack([big * np.cos(u), big * np.sin(u), np.zeros_like(u)], 1)
+    return centre + small * normals, normals
+
+
+def random_flips(normals, rng):
+    return normals * rng.choice([-1.0, 1.0], size=len(normals))[:, None]
+
+
+def test_sphere_exact(seed):
+    rng = np.random.default_rng(seed)
+    points, outward = sphere(3000, rng)
+    oriented = orient_normals(points, random_flips(outward, rng))
+    np.testing.assert_allclose(oriented, outward)
+
+
+def test_torus_exact(seed):
+    rng = np.random.default_rng(seed)
+    points, outward = torus(4000, rng)
+    oriented = orient_normals(points, random_flips(outward, rng), k=8)
+    np.testing.assert_allclose(oriented, outward)
+
+
+def test_each_component_gets_its_own_seed(seed):
+    rng = np.random.default_rng(seed)
+    a, na = sphere(1500, rng, centre=(0, 0, 0))
+    b, nb = sphere(1200, rng, centre=(5, 1, -2), radius=0.7)
+    points, outward = np.concatenate([a, b]), np.concatenate([na, nb])
+    oriented = orient_normals(points, random_flips(outward, rng))
+    np.testing.assert_allclose(oriented, outward)
+
+
+def test_viewpoint_orients_a_scan_towards_the_scanner(seed):
+    rng = np.random.default_rng(seed)
+    points, outward = sphere(4000, rng)
+    seen = points[:, 2] > 0.25  # what a scanner at (0, 0, 5) sees of the unit sphere
+    points, outward = points[seen], outward[seen]
+    oriented = orient_normals(points, random_flips(outward, rng), viewpoint=(0.0, 0.0, 5.0))
+    np.testing.assert_allclose(oriented, outward)
+    inward = orient_normals(points, outward, viewpoint=torch.tensor([0.0, 0.0, 0.0]))
+    np.testing.assert_allclose(inward, -outward)
+
+
+def test_torch_in_torch_out_and_lengths_kept(seed):
+    rng = np.random.default_rng(seed)
+    points, outward = sphere(800, rng)
+    scaled = random_flips(outward, rng) * rng.uniform(0.5, 2.0, size=(len(points), 1))
+    result = orient_normals(torch.from_numpy(points).float(), torch.from_numpy(scaled).float())
+    assert isinstance(result, torch.Tensor) and result.dtype == torch.float32
+    expected = np.abs(scaled) * np.sign(outward)
+    np.testing.assert_allclose(result.numpy(), expected, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["armadillo100k", "bunny100k"])
+def test_official_normals_with_random_flips(shared_dir, name, seed):
+    shape = read_pcpnet_shape(os.path.join(shared_dir, "data", "pcpnet"), name, use_cache=False, fields=("normals",))
+    points, truth = shape.points.astype(np.float64), shape.normals.astype(np.float64)
+    # scipy's tree stands in for kNN on 100k points, so the test does not depend on the compiled
+    # kernels; the benchmark runs the same cloud through msecnet.ops.knn.
+    neighbors = cKDTree(points).query(points, 11)[1]
+    oriented = orient_normals(points, random_flips(truth, np.random.default_rng(seed)), neighbors=neighbors)
+    agreement = float(np.mean(np.einsum("ij,ij->i", oriented, truth) > 0))
+    assert agreement >= 0.99, f"{name}: only {agreement:.2%} of the signs agree with the official normals"
+
+
+def test_bad_input_is_named():
+    points = np.random.default_rng(0).normal(size=(50, 3))
+    with pytest.raises(ValueError, match="same shape"):
+        orient_normals(points, points[:40])
+    bad = points.copy()
+    bad[7, 1] = np.nan
+    with pytest.raises(ValueError, match=r"normals contains NaN or Inf \(first bad rows: \[7\]\)"):
+        orient_normals(points, bad)
+    zero = points.copy()
+    zero[3] = 0
+    with pytest.raises(ValueError, match="zero-length"):
+        orient_normals(points, zero)
+    with pytest.raises(ValueError, match="k must be a positive integer"):
+        orient_normals(points, points, k=0)
+    with pytest.raises(ValueError, match="viewpoint must be 3 finite"):
+        orient_normals(points, points, viewpoint=(0, 1))
+    with pytest.raises(ValueError, match="shape \\(n, 3\\)"):
+        orient_normals(points[:, :2], points[:, :2])
+
+
+def test_missing_open3d_names_the_extra(monkeypatch):
+    monkeypatch.setitem(sys.modules, "open3d", None)  # makes `import open3d` raise ImportError
+    points, normals = sphere(100, np.random.default_rng(0))
+    with pytest.raises(RuntimeError, match=r"pip install msecnet\[recon\]"):
+        poisson_reconstruct(points, normals)
+
+
+def test_poisson_reconstructs_a_sphere_and_trims(tmp_path):
+    pytest.importorskip("open3d")
+    points, normals = sphere(4000, np.random.default_rng(1))
+    vertices, faces, densities = poisson_reconstruct(points, normals, depth=6)
+    radius = np.linalg.norm(vertices, axis=1)
+    assert len(faces) > 1000 and len(densities) == len(vertices)
+    assert abs(np.median(radius) - 1.0) < 0.02
+    trimmed, trimmed_faces, _ = poisson_reconstruct(points, normals, depth=6, trim_quantile=0.2)
+    assert len(trimmed) < len(vertices) and trimmed_faces.max() < len(trimmed)
+    path = tmp_path / "sphere.ply"
+    write_mesh(path, vertices, faces)
+    back_vertices, back_faces = read_mesh(path)
+    np.testing.assert_allclose(back_vertices, vertices, atol=1e-6)
+    np.testing.assert_array_equal(back_faces, faces)
+    with pytest.raises(FileExistsError):
+        write_mesh(path, vertices, faces)
+
+
+def _hull_mesh(n=600):
+    points, _ = sphere(n, np.random.default_rng(2))
+    return points, ConvexHull(points).simplices.astype(np.int64)
+
+
+def test_vertex_clustering_bounds_the_face_count():
+    vertices, faces = _hull_mesh(3000)
+    small_vertices, small_faces = cluster_vertices(vertices, faces, max_faces=1000)
+    assert 100 < len(small_faces) <= 1000 and small_faces.max() < len(small_vertices)
+
+
+def _is_png(path):
+    with open(path, "rb") as f:
+        return f.read(8) == b"\x89PNG\r\n\x1a\n" and os.path.getsize(path) > 10_000
+
+
+def test_render_writes_pictures(tmp_path):
+    pytest.importorskip("matplotlib")
+    from msecnet.surface import render
+
+    points, normals = sphere(5000, np.random.default_rng(3))
+    render.render_normals(tmp_path / "normals.png", points, normals)
+    noisy = normals + np.random.default_rng(4).normal(scale=0.1, size=normals.shape)
+    rmse = render.render_error(tmp_path / "error.png", points, noisy, normals)
+    assert 3.0 < rmse < 15.0
+    vertices, faces = _hull_mesh()
+    render.render_mesh(tmp_path / "mesh.png", vertices, faces, up="z")
+    for name in ("normals.png", "error.png", "mesh.png"):
+        assert _is_png(tmp_path / name), name
+
+
+def test_cli_orient_then_render(tmp_path, capsys):
+    rng = np.random.default_rng(5)
+    points, outward = sphere(1000, rng)
+    source = tmp_path / "cloud.ply"
+    write_point_cloud(source, points, random_flips(outward, rng))
+    out = tmp_path / "oriented.ply"
+    assert cli.main(["orient", str(source), "-o", str(out)]) == 0
+    read_points, oriented = read_point_cloud(out)
+    assert np.all(np.einsum("ij,ij->i", oriented, read_points) > 0)
+
+    assert cli.main(["orient", str(source), "-o", str(source), "--overwrite"]) == 2
+    assert "is an input file" in capsys.readouterr().err
+    write_point_cloud(tmp_path / "bare.ply", points)
+    assert cli.main(["orient", str(tmp_path / "bare.ply"), "-o", str(tmp_path / "x.ply")]) == 2
+    assert "has no normals; pass --normals FILE" in capsys.readouterr().err
+
+    if pytest.importorskip("matplotlib"):
+        picture = tmp_path / "oriented.png"
+        assert cli.main(["render", str(out), "-o", str(picture), "--ground-truth", str(out)]) == 0
+        assert "RMSE 0.00" in capsys.readouterr().out and _is_png(picture)
+
+
+def test_cli_reconstruct(tmp_path, capsys):
+    pytest.importorskip("open3d")
+    points, outward = sphere(3000, np.random.default_rng(6))
+    source = tmp_path / "cloud.ply"
+    write_point_cloud(source, points, outward)
+    mesh = tmp_path / "mesh.ply"
+    assert cli.main(["reconstruct", str(source), "-o", str(mesh), "--depth", "6", "--trim", "0.05"]) == 0
+    vertices, faces = read_mesh(mesh)
+    assert len(faces) > 1000 and abs(np.median(np.linalg.norm(vertices, axis=1)) - 1.0) < 0.02
