@@ -15,11 +15,17 @@ def check_points(name, points, dims=2):
     check_float(name, points)
     # On CUDA this check would cost a device->host sync per op call (a dozen per model forward), so
     # there the entry points (estimate_normals, the training data) validate clouds once instead.
-    if not points.is_cuda and points.numel() and not bool(torch.isfinite(points).all()):
+    # Under torch.compile value checks would break the graph: they run eagerly only.
+    if _inspect_values(points) and not bool(torch.isfinite(points).all()):
         bad = (~torch.isfinite(points)).any(-1).reshape(-1).nonzero().reshape(-1)[:5].tolist()
         raise ValueError(
             f"{name} contains NaN or Inf coordinates (first bad rows: {bad}); "
             "remove or repair those points first")
+
+
+def _inspect_values(t):
+    """Whether value checks (finite, sorted, in range) run: on CPU tensors, outside torch.compile."""
+    return t.device.type == "cpu" and t.numel() > 0 and not torch.compiler.is_compiling()
 
 
 def check_float(name, t):
@@ -36,7 +42,7 @@ def check_offsets(name, offsets, device, num_rows=None):
         raise TypeError(f"{name} must be int32 (cumulative segment ends), got {offsets.dtype}")
     if offsets.device != device:
         raise ValueError(f"{name} is on {offsets.device} but the points are on {device}; move it")
-    if offsets.device.type == "cpu" and offsets.numel():
+    if _inspect_values(offsets):
         if bool((offsets[1:] < offsets[:-1]).any()) or int(offsets[0]) < 0:
             raise ValueError(f"{name} must be non-decreasing cumulative ends, got {offsets.tolist()[:8]}")
         if num_rows is not None and int(offsets[-1]) != num_rows:
@@ -53,7 +59,7 @@ def check_same_device(**tensors):
 def check_index(name, idx, num_rows):
     if not isinstance(idx, torch.Tensor) or idx.dtype != torch.int64:
         raise TypeError(f"{name} must be an int64 tensor of row indices")
-    if idx.device.type == "cpu" and idx.numel():
+    if _inspect_values(idx):
         lo, hi = int(idx.min()), int(idx.max())
         if lo < -1 or hi >= num_rows:
             raise IndexError(f"{name} holds indices in [{lo}, {hi}] but valid rows are -1 (none) to {num_rows - 1}")

@@ -41,7 +41,7 @@ def _check_fps(points, offsets, sample_offsets, start):
         raise ValueError(f"offsets has {offsets.numel()} segments but sample_offsets has {sample_offsets.numel()}")
     if start < 0:
         raise ValueError(f"start must be a non-negative local index, got {start}")
-    if offsets.device.type == "cpu" and offsets.numel():
+    if _checks._inspect_values(offsets):
         sizes = torch.diff(offsets, prepend=offsets.new_zeros(1))
         counts = torch.diff(sample_offsets, prepend=sample_offsets.new_zeros(1))
         if bool((counts > sizes).any()):

@@ -1,0 +1,34 @@
+"""Shared timing helper for the benchmarks: warm-up, then the median of repeats; on CUDA the time
+between two events on the current stream (synchronised before reading), on the CPU wall time."""
+import statistics
+import time
+
+import torch
+
+
+def time_call(fn, device="cpu", repeats=5, warmup=1, budget_s=None):
+    """Median seconds of `fn()` over `repeats` runs after `warmup` runs. With `budget_s`, stops
+    repeating once that much time has been spent (at least one timed run)."""
+    cuda = torch.device(device).type == "cuda"
+    for _ in range(warmup):
+        fn()
+    if cuda:
+        torch.cuda.synchronize()
+    times, spent = [], 0.0
+    for _ in range(repeats):
+        if cuda:
+            begin, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            begin.record()
+            fn()
+            end.record()
+            end.synchronize()
+            t = begin.elapsed_time(end) / 1000.0
+        else:
+            t0 = time.perf_counter()
+            fn()
+            t = time.perf_counter() - t0
+        times.append(t)
+        spent += t
+        if budget_s is not None and spent >= budget_s:
+            break
+    return statistics.median(times)

@@ -1,0 +1,285 @@
+"""Time every msecnet point op at the model's shapes and on one large cloud: ours (compiled kernels)
+vs the pure-PyTorch reference vs the best installed peer library, side by side in one run.
+
+    python benchmarks/bench_ops.py --device cpu --json ops_cpu.json [--quick]
+
+Ops whose kernel is not registered in this build show "n/a". References that would take minutes are
+run on a slice and extrapolated linearly (the row says so). Peers are optional imports: fpsample,
+pykdtree, scipy cKDTree, Open3D (CPU); torch-cluster, PyTorch3D (CUDA).
+"""
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _timing import time_call  # noqa: E402
+
+from msecnet import ops  # noqa: E402
+from msecnet.ops import _checks  # noqa: E402
+
+B, N = 128, 700
+
+
+def registered(op, device):
+    key = "CUDA" if torch.device(device).type == "cuda" else "CPU"
+    try:
+        return torch._C._dispatch_has_kernel_for_dispatch_key("msecnet::" + op, key)
+    except RuntimeError:
+        return False
+
+
+def peer_fns(device):
+    """name -> {task: fn(args) -> None} for the peers importable here."""
+    peers = {}
+    if device.type == "cpu":
+        try:
+            import fpsample
+            peers["fpsample"] = {
+                "fps_batch": lambda p, m: [fpsample.bucket_fps_kdline_sampling(c, m, 3, start_idx=0) for c in p],
+                "fps_cloud": lambda p, m: fpsample.bucket_fps_kdline_sampling(p, m, 7, start_idx=0)}
+        except ImportError:
+            pass
+        try:
+            from pykdtree.kdtree import KDTree
+            peers["pykdtree"] = {"knn": lambda ref, q, k: KDTree(ref).query(q, k=k)}
+        except ImportError:
+            pass
+        try:
+            from scipy.spatial import cKDTree
+            peers["scipy cKDTree"] = {"knn": lambda ref, q, k: cKDTree(ref).query(q, k=k, workers=-1)}
+        except ImportError:
+            pass
+        try:
+            import open3d as o3d
+            pcd = lambda a: o3d.geometry.PointCloud(o3d.utility.Vector3dVector(a.astype(np.float64)))
+            peers["Open3D"] = {"fps_cloud": lambda p, m: pcd(p).farthest_point_down_sample(m)}
+        except ImportError:
+            pass
+    else:
+        try:
+            import torch_cluster
+            peers["torch-cluster"] = {
+                "fps_batch_t": lambda p, m: torch_cluster.fps(
+                    p.reshape(-1, 3), torch.arange(p.shape[0], device=p.device).repeat_interleave(p.shape[1]),
+                    m / p.shape[1], random_start=False),
+                "knn_t": lambda ref, q, k: torch_cluster.knn(ref.reshape(-1, 3), q.reshape(-1, 3), k,
+                                                             torch.arange(ref.shape[0], device=ref.device).repeat_interleave(ref.shape[1]),
+                                                             torch.arange(q.shape[0], device=q.device).repeat_interleave(q.shape[1]))}
+        except ImportError:
+            pass
+        try:
+            from pytorch3d.ops import knn_points, sample_farthest_points
+            peers["PyTorch3D"] = {"fps_batch_t": lambda p, m: sample_farthest_points(p, K=m),
+                                  "knn_t": lambda ref, q, k: knn_points(q, ref, K=k)}
+        except ImportError:
+            pass
+    return peers
+
+
+class Bench:
+    def __init__(self, device, quick):
+        self.device, self.quick = device, quick
+        self.repeats = 3 if quick else 7
+        self.rows = []
+        self.peers = peer_fns(device)
+
+    def time(self, fn, scale=1.0):
+        budget = 1.0 if self.quick else 5.0
+        return time_call(fn, self.device, repeats=self.repeats, warmup=1, budget_s=budget) * scale
+
+    def row(self, name, op, ours, reference, ref_note="", peer_task=None, peer_args=()):
+        """ours/reference: callables (reference may be (fn, scale) when run on a slice)."""
+        entry = {"name": name, "ours_s": None, "reference_s": None, "reference_note": ref_note,
+                 "peer": None, "peer_s": None}
+        try:
+            if registered(op, self.device):
+                entry["ours_s"] = self.time(ours)
+        except Exception as exc:  # a kernel still being written must not stop the other rows
+            entry["ours_error"] = str(exc).splitlines()[0][:120]
+        fn, scale = reference if isinstance(reference, tuple) else (reference, 1.0)
+        with ops.use_backend("reference"):
+            entry["reference_s"] = self.time(fn, scale)
+        for peer, tasks in self.peers.items():
+            if peer_task in tasks:
+                t = self.time(lambda: tasks[peer_task](*peer_args))
+                if entry["peer_s"] is None or t < entry["peer_s"]:
+                    entry["peer"], entry["peer_s"] = peer, t
+        self.rows.append(entry)
+        print(format_row(entry), flush=True)
+
+
+def fmt_t(t):
+    return "n/a" if t is None else (f"{t * 1e3:9.2f} ms" if t < 10 else f"{t:9.1f} s ")
+
+
+def fmt_ratio(a, b):
+    return "" if a is None or b is None else f"{a / b:7.1f}x"
+
+
+HEADER = f"{'op':44s} {'ours':>12s} {'reference':>12s} {'ref/ours':>8s}  {'best peer':>13s} {'peer':>12s} {'peer/ours':>9s}"
+
+
+def format_row(e):
+    note = f"  [{e['reference_note']}]" if e["reference_note"] else ""
+    err = f"  [ours failed: {e['ours_error']}]" if "ours_error" in e else ""
+    return (f"{e['name']:44s} {fmt_t(e['ours_s']):>12s} {fmt_t(e['reference_s']):>12s} "
+            f"{fmt_ratio(e['reference_s'], e['ours_s']):>8s}  {e['peer'] or '-':>13s} {fmt_t(e['peer_s']):>12s} "
+            f"{fmt_ratio(e['peer_s'], e['ours_s']):>9s}{note}{err}")
+
+
+def fwd_bwd(fn, *inputs):
+    def run():
+        out = fn()
+        out.sum().backward()
+        for t in inputs:
+            t.grad = None
+    return run
+
+
+def neighbours(query, query_offsets, ref, ref_offsets, k, device):
+    """Input indices for the aggregation rows, on the reference when this build has no kNN kernel."""
+    backend = "native" if registered("knn", device) else "reference"
+    with ops.use_backend(backend):
+        return ops.knn(query, query_offsets, ref, ref_offsets, k)[0]
+
+
+def model_rows(b, device):
+    gen = torch.Generator().manual_seed(0)
+    pts = torch.rand(B, N, 3, generator=gen).to(device)
+    pts_np = pts.cpu().numpy()
+    flat = pts.reshape(-1, 3)
+    off = _checks.dense_offsets(B, N, device)
+    sub = 8  # reference FPS runs 8 of the 128 patches
+    b.row(f"fps {B}x{N}->{N // 2}", "fps", lambda: ops.fps_dense(pts, N // 2),
+          (lambda: ops.fps_dense(pts[:sub], N // 2), B / sub), f"{sub} patches x{B // sub}",
+          "fps_batch" if device.type == "cpu" else "fps_batch_t",
+          (pts_np, N // 2) if device.type == "cpu" else (pts, N // 2))
+    for k in (16, 9, 3):
+        b.row(f"knn {B}x{N} k={k}", "knn", lambda k=k: ops.knn_dense(pts, pts, k), lambda k=k: ops.knn_dense(pts, pts, k),
+              peer_task="knn" if device.type == "cpu" else "knn_t",
+              peer_args=_knn_peer_args(pts, k, device))
+    coarse = pts[:, : N // 2].contiguous()
+    feat = torch.randn(B, N // 2, 256, device=device, requires_grad=True)
+    interp = lambda: ops.three_nn_interpolate(pts, coarse, feat)
+    b.row(f"three_nn_interpolate {B}x{N // 2}->{N} C=256", "interpolate", interp, interp)
+    b.row("  (fwd+bwd)", "interpolate_backward", fwd_bwd(interp, feat), fwd_bwd(interp, feat))
+    idx9 = neighbours(flat, off, flat, off, 9, device)
+    u = torch.randn(B * N, 1024, device=device, requires_grad=True)
+    lap = lambda: ops.edge_relu_mean(u, idx9)
+    b.row(f"edge_relu_mean N={B * N} C=1024 k=9", "edge_relu_mean", lap, lap)
+    b.row("  (fwd+bwd)", "edge_relu_mean_backward", fwd_bwd(lap, u), fwd_bwd(lap, u))
+    half_off = _checks.dense_offsets(B, N // 2, device)
+    idx16 = neighbours(coarse.reshape(-1, 3), half_off, flat, off, 16, device)
+    x = torch.randn(B * N, 256, device=device, requires_grad=True)
+    gmax = lambda: ops.gather_max(x, idx16)
+    b.row(f"gather_max {B * N // 2}x16 C=256", "gather_max", gmax, gmax)
+    b.row("  (fwd+bwd)", "gather_max_backward", fwd_bwd(gmax, x), fwd_bwd(gmax, x))
+    idx16s = neighbours(flat, off, flat, off, 16, device)
+    g = torch.randn(B * N, 64, device=device, requires_grad=True)
+    offset = torch.randn(B * N, 16, 3, device=device, requires_grad=True)
+    weight = torch.randn(64, 3, device=device, requires_grad=True)
+    gol = lambda: ops.gather_offset_linear(g, idx16s, offset, weight)
+    b.row(f"gather_offset_linear {B * N}x16 C=64", "gather_offset_linear", gol, gol)
+    b.row("  (fwd+bwd)", "gather_offset_linear_backward", fwd_bwd(gol, g, offset, weight),
+          fwd_bwd(gol, g, offset, weight))
+
+
+def _knn_peer_args(pts, k, device):
+    if device.type == "cuda":
+        return (pts, pts, k)
+    # CPU trees work per patch: build and query all 128 of them
+    return (_PerPatch(pts.cpu().numpy()), None, k)
+
+
+class _PerPatch:
+    """Marks a batch of patches for the CPU tree peers (one tree per patch)."""
+    def __init__(self, arr):
+        self.arr = arr
+
+
+def cloud_rows(b, device, quick):
+    gen = torch.Generator().manual_seed(1)
+    n = 100_000
+    cloud = torch.rand(n, 3, generator=gen).to(device)
+    cloud_np = cloud.cpu().numpy()
+    one = torch.tensor([n], dtype=torch.int32, device=device)
+    m = 25_000
+    ref_m = 200 if quick else 1000
+    b.row(f"fps one cloud {n}->{m}", "fps",
+          lambda: ops.fps(cloud, one, torch.tensor([m], dtype=torch.int32, device=device), total_samples=m),
+          (lambda: ops.fps(cloud, one, torch.tensor([ref_m], dtype=torch.int32, device=device)), m / ref_m),
+          f"{ref_m} samples x{m // ref_m}", "fps_cloud", (cloud_np, m))
+    ref_q = 512 if quick else 2048
+    qoff = torch.tensor([ref_q], dtype=torch.int32, device=device)
+    b.row(f"knn one cloud {n} k=16", "knn", lambda: ops.knn(cloud, one, cloud, one, 16),
+          (lambda: ops.knn(cloud[:ref_q], qoff, cloud, one, 16), n / ref_q), f"{ref_q} queries x{n // ref_q}",
+          "knn" if device.type == "cpu" else "knn_t",
+          (cloud_np, cloud_np, 16) if device.type == "cpu" else (cloud[None], cloud[None], 16))
+    q = cloud[:400].contiguous()
+    q_off = torch.tensor([400], dtype=torch.int32, device=device)
+    ref_q = 50 if quick else 100
+    b.row(f"knn one cloud {n}, 400 queries k=700", "knn", lambda: ops.knn(q, q_off, cloud, one, 700),
+          (lambda: ops.knn(q[:ref_q], torch.tensor([ref_q], dtype=torch.int32, device=device), cloud, one, 700),
+           400 / ref_q), f"{ref_q} queries x{400 // ref_q}",
+          "knn" if device.type == "cpu" else "knn_t",
+          (cloud_np, cloud_np[:400], 700) if device.type == "cpu" else (cloud[None], q[None], 700))
+
+
+def wrap_per_patch(peers):
+    """Lets the CPU kNN peers take a _PerPatch batch (a loop of one tree per patch)."""
+    for tasks in peers.values():
+        if "knn" in tasks:
+            single = tasks["knn"]
+            tasks["knn"] = lambda ref, q, k, single=single: (
+                [single(p, p, k) for p in ref.arr] if isinstance(ref, _PerPatch) else single(ref, q, k))
+
+
+def machine_info(device):
+    commit = None
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                                cwd=os.path.dirname(os.path.abspath(__file__))).stdout.strip() or None
+    except OSError:
+        pass
+    cpu = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {"device": str(device), "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
+            "cpu": cpu, "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+            "torch": torch.__version__, "python": platform.python_version(), "commit": commit}
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    parser.add_argument("--json", help="write the rows and machine info to this file")
+    parser.add_argument("--quick", action="store_true", help="fewer repeats and smaller reference slices")
+    parser.add_argument("--only", help="run only rows whose name contains this text (e.g. fps)")
+    args = parser.parse_args(argv)
+    device = torch.device(args.device)
+    bench = Bench(device, args.quick)
+    wrap_per_patch(bench.peers)
+    if args.only:
+        original = bench.row
+        bench.row = lambda name, *a, **kw: original(name, *a, **kw) if args.only in name else None
+    info = machine_info(device)
+    print(json.dumps(info))
+    print(HEADER)
+    model_rows(bench, device)
+    cloud_rows(bench, device, args.quick)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"machine": info, "rows": bench.rows}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
