@@ -1,0 +1,234 @@
+"""Training: device-side patch data, exact resume, sharded checkpoints, the JSONL log, the CLI, and
+DDP on two gloo processes. Tiny clouds, 64-point patches and d_fused = 32 keep every run to seconds."""
+import json
+import os
+import socket
+
+import numpy as np
+import pytest
+import torch
+
+from msecnet import io, ops
+from msecnet.training import checkpoint as ckpt
+from msecnet.training.dataset import EpochSampler, PackedClouds, check_held_out
+from msecnet.training.trainer import TrainConfig, Trainer, train, train_step
+
+PATCH = 64
+SHARD = 1 << 20  # 1 MB shards so that even a tiny model's checkpoint is split
+
+
+def _backend():
+    """Our kernels when this build has CPU kernels, else the references (a source checkout)."""
+    from msecnet.ops import _lib
+    have = _lib._LOAD_ERROR is None and torch._C._dispatch_has_kernel_for_dispatch_key("msecnet::knn", "CPU")
+    return "native" if have else "reference"
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """The CI machine is small and shared: one intra-op thread is several times faster than two."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+    ops.set_backend("native")
+
+
+def _cloud(kind, n, rng):
+    """A noisy analytic surface with its exact (pre-noise) normals."""
+    if kind == "sphere":
+        normals = rng.normal(size=(n, 3))
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        points = normals.copy()
+    elif kind == "plane":
+        points = np.c_[rng.uniform(-1, 1, (n, 2)), np.zeros(n)]
+        normals = np.tile([0.0, 0.0, 1.0], (n, 1))
+    else:  # cylinder
+        angle, height = rng.uniform(0, 2 * np.pi, n), rng.uniform(-1, 1, n)
+        normals = np.c_[np.cos(angle), np.sin(angle), np.zeros(n)]
+        points = normals + np.c_[np.zeros(n), np.zeros(n), height]
+    points = points + rng.uniform(-0.01, 0.01, points.shape)
+    return points.astype(np.float32), normals.astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    """A PCPNet-layout folder: 3 training clouds, 2 held-out validation clouds, 1 test cloud."""
+    root = tmp_path_factory.mktemp("pcpnet_like")
+    rng = np.random.default_rng(0)
+    lists = {"trainingset_whitenoise.txt": ["sphere_a", "plane_a", "cylinder_a"],
+             "validationset_whitenoise.txt": ["sphere_b", "cylinder_b"], "testset_no_noise.txt": ["plane_t"]}
+    for names in lists.values():
+        for name in names:
+            points, normals = _cloud(name.split("_")[0], 1500, rng)
+            io.write_pcpnet_shape(str(root), name, points, normals)
+    for list_name, names in lists.items():
+        io.write_list(str(root / "list" / list_name), names)
+    return str(root)
+
+
+def _config(data_dir, out, **overrides):
+    options = dict(data_dir=data_dir, out=str(out), epochs=3, batch_size=4, d_fused=32, patch_size=PATCH,
+                   centers_per_epoch=16, val_patches=8, device="cpu", backend=_backend(), log_every=1,
+                   checkpoint_minutes=60.0, shard_bytes=SHARD, show_progress=False)
+    options.update(overrides)
+    return TrainConfig(**options)
+
+
+def _weights(run_dir):
+    return ckpt.load_checkpoint(os.path.join(run_dir, "checkpoints", "last"))["model"]
+
+
+def test_sampler_draws_distinct_centres_and_splits_batches_across_ranks():
+    full = EpochSampler(1000, 96, 32, seed=3)
+    epoch0 = torch.cat([full.next() for _ in range(full.steps_per_epoch)])
+    assert full.epoch == 1 and full.position == 0
+    assert epoch0.unique().numel() == 96 and int(epoch0.max()) < 1000
+    assert not torch.equal(full.batch(1, 0), full.batch(0, 0))        # a fresh draw every epoch
+    ranks = [EpochSampler(1000, 96, 32, seed=3, rank=r, world_size=2) for r in range(2)]
+    shares = torch.cat([s.batch(0, 1) for s in ranks]).sort().values
+    assert torch.equal(shares, full.batch(0, 1))                        # the ranks share one global batch
+    resumed = EpochSampler(1000, 96, 32, seed=3)
+    resumed.load_state_dict(full.state_dict())
+    assert torch.equal(resumed.next(), full.next())
+    with pytest.raises(ValueError, match="num_points"):
+        EpochSampler(999, 96, 32, seed=3).load_state_dict(full.state_dict())
+
+
+def test_patches_come_from_their_own_cloud_with_rotated_normals(data_dir):
+    clouds = PackedClouds.from_list(data_dir, "trainingset_whitenoise.txt", "cpu", PATCH)
+    ops.set_backend(_backend())
+    centers = torch.tensor([5, 1400, 1500, 2999, 4000])
+    xyz, gt, cloud = clouds.patches(centers, PATCH)
+    assert xyz.shape == gt.shape == (5, PATCH, 3)
+    assert cloud.tolist() == [0, 0, 1, 1, 2]
+    assert torch.allclose(xyz[:, 0], torch.zeros(3), atol=1e-6)         # row 0 is the centre
+    assert torch.allclose(torch.linalg.vector_norm(gt, dim=-1), torch.ones(5, PATCH), atol=1e-5)
+    # the plane's normal is (0, 0, 1) in cloud axes; in the PCA frame it is the third axis
+    assert torch.allclose(gt[2:4, :, 2].abs(), torch.ones(2, PATCH), atol=1e-3)
+
+
+def test_validation_refuses_training_and_test_clouds(data_dir):
+    with pytest.raises(ValueError, match="training clouds"):
+        check_held_out(data_dir, ["sphere_a", "plane_a"], ["sphere_a"])
+    with pytest.raises(ValueError, match="testset_no_noise"):
+        check_held_out(data_dir, ["sphere_a"], ["plane_t_noise_white_1.00e-02"])   # a test shape, noisier
+    check_held_out(data_dir, ["sphere_a"], ["sphere_b_ddist_minmax"])
+
+
+def test_loss_decreases_on_a_fixed_batch(data_dir, tmp_path):
+    trainer = Trainer(_config(data_dir, tmp_path / "run"))
+    xyz, gt, _ = trainer.train_data.patches(trainer.sampler.batch(0, 0), PATCH)
+    losses = [float(train_step(trainer.model, trainer.optimizer, xyz, gt, trainer.autocast)) for _ in range(6)]
+    assert losses[-1] < 0.8 * losses[0], losses
+
+
+def test_resume_reproduces_an_uninterrupted_run(data_dir, tmp_path):
+    straight = tmp_path / "straight"
+    train(_config(data_dir, straight, max_steps=6))
+    split = tmp_path / "split"
+    first = train(_config(data_dir, split, max_steps=3))
+    assert first["reason"] == "max_steps" and first["step"] == 3
+    second = train(_config(data_dir, split, max_steps=6), resume=True)
+    assert second["step"] == 6 and second["epoch"] == 1
+    a, b = _weights(straight), _weights(split)
+    assert a.keys() == b.keys()
+    for name in a:
+        assert torch.equal(a[name], b[name]), name
+    # steps 1-4 made one epoch: it was validated and saved as the best checkpoint too
+    assert ckpt.checkpoint_exists(os.path.join(split, "checkpoints", "best"))
+    for which in ("last", "best"):
+        directory = os.path.join(split, "checkpoints", which)
+        shards = ckpt.shard_files(directory)
+        assert len(shards) > 1 and all(os.path.getsize(p) <= SHARD for p in shards)
+        assert sorted(os.listdir(directory)) == sorted([ckpt.INDEX] + [os.path.basename(p) for p in shards])
+    best = ckpt.load_checkpoint(os.path.join(split, "checkpoints", "best"))
+    assert best["step"] == 4 and "optimizer" not in best               # export needs the weights only
+
+    records = [json.loads(line) for line in open(split / "log.jsonl")]
+    steps = [r for r in records if r["event"] == "train"]
+    assert [r["step"] for r in steps] == [1, 2, 3, 4, 5, 6]
+    for r in steps:
+        assert {"loss", "lr", "patches_per_s", "gpu_mem_mb", "epoch", "time"} <= r.keys()
+        assert np.isfinite(r["loss"]) and r["patches_per_s"] > 0
+    epoch = next(r for r in records if r["event"] == "epoch")
+    assert epoch["epoch"] == 1 and np.isfinite(epoch["val_loss"]) and 0 <= epoch["val_rmse_deg"] <= 90
+    assert [r["resumed"] for r in records if r["event"] == "start"] == [False, True]
+
+    with pytest.raises(FileExistsError, match="--resume"):
+        Trainer(_config(data_dir, split))
+    with pytest.raises(ValueError, match="d_fused"):
+        Trainer(_config(data_dir, split, d_fused=48), resume=True)
+
+
+def test_checkpoint_shards_detect_corruption(tmp_path):
+    state = {"weights": torch.randn(70_000), "step": 7, "nested": {"rng": [1, 2.5, "x"]}}
+    directory = tmp_path / "ckpt"
+    index = ckpt.save_checkpoint(str(directory), state, max_shard_bytes=100_000)
+    assert len(index["shards"]) >= 3
+    loaded = ckpt.load_checkpoint(str(directory))
+    assert torch.equal(loaded["weights"], state["weights"]) and loaded["nested"] == state["nested"]
+    shard = ckpt.shard_files(str(directory))[1]
+    with open(shard, "r+b") as f:
+        f.write(b"\0\0\0\0")
+    with pytest.raises(RuntimeError, match="corrupt"):
+        ckpt.load_checkpoint(str(directory))
+
+
+def test_cli_train_resume_and_export(data_dir, tmp_path):
+    from msecnet.cli import main
+
+    run = str(tmp_path / "cli_run")
+    common = [data_dir, "--out", run, "--device", "cpu", "--backend", _backend()]
+    assert main(["train", *common, "--epochs", "2", "--batch-size", "4", "--d-fused", "32", "--patch-size",
+                 str(PATCH), "--centers-per-epoch", "8", "--val-patches", "4", "--log-every", "1",
+                 "--time-limit", "0"]) == 0                             # a spent budget: stop after one step
+    assert ckpt.read_index(os.path.join(run, "checkpoints", "last"))["step"] == 1
+    assert main(["train", *common, "--resume"]) == 0                     # runs to the planned 2 epochs
+    last = ckpt.read_index(os.path.join(run, "checkpoints", "last"))
+    assert last["step"] == 4 and last["epoch"] == 2
+    out = str(tmp_path / "weights" / "tiny.pt")
+    assert main(["export-weights", run, "-o", out, "--description", "test clouds"]) == 0
+    with open(out[:-3] + ".json") as f:
+        card = json.load(f)
+    assert card["epochs_done"] == 2 and card["epochs_planned"] == 2 and card["description"] == "test clouds"
+    assert card["data"]["train_clouds"] == ["sphere_a", "plane_a", "cylinder_a"]
+    assert np.isfinite(card["final_val_loss"]) and card["protocol"]["batch_size"] == 4
+    from msecnet.pretrained import load_weights
+    model = load_weights(out)
+    best = ckpt.load_checkpoint(os.path.join(run, "checkpoints", "best"))["model"]
+    assert model.config.d_fused == 32 and card["checkpoint"] == "best"
+    assert all(torch.equal(v, best[k]) for k, v in model.state_dict().items())
+    assert main(["export-weights", run, "-o", out]) == 2                 # never overwrites silently
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ddp_worker(rank, world_size, port, config):
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world_size),
+                      RANK=str(rank), LOCAL_RANK=str(rank))
+    torch.set_num_threads(1)
+    trainer = Trainer(config)
+    trainer.run()
+    torch.save(trainer.model.state_dict(), os.path.join(config.out, f"rank{rank}.pt"))
+    torch.distributed.destroy_process_group()
+
+
+def test_ddp_two_gloo_processes_keep_identical_weights(data_dir, tmp_path):
+    import torch.multiprocessing as mp
+
+    config = _config(data_dir, tmp_path / "ddp", max_steps=2)
+    os.makedirs(config.out)
+    mp.spawn(_ddp_worker, args=(2, _free_port(), config), nprocs=2, join=True)
+    ranks = [torch.load(os.path.join(config.out, f"rank{r}.pt"), weights_only=True) for r in range(2)]
+    saved = _weights(config.out)
+    for name, value in ranks[0].items():
+        if value.is_floating_point() and "running" not in name:      # BN statistics are per GPU
+            assert torch.equal(value, ranks[1][name]), name
+            assert torch.equal(value, saved[name]), name
+    index = ckpt.read_index(os.path.join(config.out, "checkpoints", "last"))
+    assert index["step"] == 2 and index["meta"]["train_config"]["batch_size"] == 4
