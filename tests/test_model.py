@@ -190,27 +190,36 @@ def _run(model, xyz, target):
     return pred.detach(), {n: p.grad.detach().clone() for n, p in model.named_parameters()}
 
 
-def _assert_rel_close(a, b, name):
-    scale = float(b.abs().max()) or 1.0
-    torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4 * scale, msg=lambda m: f"{name}: {m}")
+def _assert_rel_close(a, b, name, rtol):
+    # Relative to the tensor's scale; the floor covers gradients that are zero in exact arithmetic
+    # (biases feeding a BatchNorm), where both sides hold only rounding noise.
+    scale = float(b.abs().max())
+    torch.testing.assert_close(a, b, rtol=rtol, atol=rtol * scale + 1e-7, msg=lambda m: f"{name}: {m}")
 
 
+# In training mode, BatchNorm over a freshly initialised model amplifies 1-ulp differences (the
+# kernels sum the 3 offset terms in another order than the BLAS product) by ~1e4, so the float32
+# comparison runs with BatchNorm on its running statistics, where the model is a smooth function of
+# the op outputs; float64 compares the training-mode forward and backward as well.
 @pytest.mark.parametrize("backbone", ["pointnet2", "dgcnn"])
-def test_native_backend_equals_reference(device, backbone):
+@pytest.mark.parametrize("dtype,train_mode,rtol", [(torch.float32, False, 1e-4), (torch.float64, True, 1e-8)])
+def test_native_backend_equals_reference(device, backbone, dtype, train_mode, rtol):
     why = _native_missing(device.type)
     if why:
         pytest.skip(why)
+    if dtype == torch.float64 and device.type == "cuda":
+        pytest.skip("the CUDA kNN takes float32/16 coordinates only")
     torch.manual_seed(8)
-    model = MSECNet(256, backbone=backbone, dropout=0.0).to(device)  # train-mode BN, no random mask
-    xyz = _patches(2, 96, seed=8).to(device)
-    target = F.normalize(torch.randn(2, 96, 3), dim=-1).to(device)
+    model = MSECNet(256, backbone=backbone, dropout=0.0).to(device, dtype).train(train_mode)
+    xyz = _patches(2, 96, seed=8).to(device, dtype)
+    target = F.normalize(torch.randn(2, 96, 3), dim=-1).to(device, dtype)
     with ops.use_backend("native"):
         pred_n, grads_n = _run(model, xyz, target)
     with ops.use_backend("reference"):
         pred_r, grads_r = _run(model, xyz, target)
-    _assert_rel_close(pred_n, pred_r, "output")
+    _assert_rel_close(pred_n, pred_r, "output", rtol)
     for name in grads_r:
-        _assert_rel_close(grads_n[name], grads_r[name], name)
+        _assert_rel_close(grads_n[name], grads_r[name], name, rtol)
 
 
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])

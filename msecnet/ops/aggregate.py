@@ -15,8 +15,10 @@ from ._lib import ops, register_autograd, register_fake
 
 
 def _gather(x, idx):
+    """x[idx] (m, k, C) with zero rows at -1 slots (an extra zero row also makes empty x work)."""
     valid = (idx >= 0).unsqueeze(-1)
-    return x[idx.clamp_min(0)], valid
+    padded = torch.cat([x, x.new_zeros(1, x.shape[1])])
+    return padded[torch.where(idx >= 0, idx, x.shape[0])], valid
 
 
 def edge_relu_mean_reference(u, idx):
@@ -26,6 +28,7 @@ def edge_relu_mean_reference(u, idx):
 
 
 def gather_max_reference(x, idx):
+    idx = torch.cat([idx, idx.new_full((idx.shape[0], 1), -1)], 1)  # an empty slot keeps k = 0 defined
     nb, valid = _gather(x, idx)
     out = nb.masked_fill(~valid, float("-inf")).amax(1)
     return torch.where(valid.any(1), out, torch.zeros_like(out))
@@ -45,7 +48,8 @@ def _check_rows(name, x, idx, rows_match=False):
         raise ValueError(f"idx must be (m, k), got shape {tuple(idx.shape)}")
     if rows_match and idx.shape[0] != x.shape[0]:
         raise ValueError(f"idx has {idx.shape[0]} rows but {name} has {x.shape[0]}: one neighbourhood per row")
-    _checks.check_index("idx", idx, x.shape[0])
+    if not torch.compiler.is_compiling():  # data-dependent; the kernels check the range again
+        _checks.check_index("idx", idx, x.shape[0])
 
 
 def edge_relu_mean(u, idx):

@@ -14,8 +14,8 @@ EPS = 1e-8
 
 
 def interpolate_reference(feat, idx, weight):
-    valid = (idx >= 0).unsqueeze(-1)
-    gathered = feat[idx.clamp_min(0)]  # (m, k, C): the tensor the kernel never builds
+    from .aggregate import _gather
+    gathered, valid = _gather(feat, idx)  # (m, k, C): the tensor the kernel never builds
     return (gathered * (weight.unsqueeze(-1) * valid).to(feat.dtype)).sum(1)
 
 
@@ -34,7 +34,8 @@ def _check_interpolate(feat, idx, weight):
         raise ValueError(f"idx and weight must both be (m, k); got {tuple(idx.shape)} and {tuple(weight.shape)}")
     if weight.dtype != feat.dtype:
         raise TypeError(f"weight ({weight.dtype}) must have the dtype of feat ({feat.dtype})")
-    _checks.check_index("idx", idx, feat.shape[0])
+    if not torch.compiler.is_compiling():  # data-dependent; the kernels check the range again
+        _checks.check_index("idx", idx, feat.shape[0])
 
 
 def interpolate(feat, idx, weight):

@@ -37,28 +37,37 @@ def knn_reference(query, query_offsets, ref, ref_offsets, k, chunk=4096):
 
 
 def knn(query, query_offsets, ref, ref_offsets, k):
-    """kNN on packed segments: returns (idx (m, k) int64 global rows of `ref`, dist2 (m, k))."""
+    """kNN on packed segments: returns (idx (m, k) int64 global rows of `ref`, dist2 (m, k)).
+
+    Under torch.compile the value checks (NaN/Inf, offset contents) are skipped so the graph has no
+    breaks; the kernels still check shapes, dtypes, devices and offsets."""
+    if not isinstance(k, int) or k <= 0:
+        raise ValueError(f"k must be a positive integer, got {k!r}")
+    if not torch.compiler.is_compiling():
+        _check_knn_inputs(query, query_offsets, ref, ref_offsets)
+    if not _backend.native():
+        return knn_reference(query, query_offsets, ref, ref_offsets, k)
+    return ops().knn(query.contiguous(), query_offsets.contiguous(), ref.contiguous(), ref_offsets.contiguous(), k)
+
+
+def _check_knn_inputs(query, query_offsets, ref, ref_offsets):
+    _checks.check_same_device(query=query, ref=ref)
     _checks.check_points("query", query)
     _checks.check_points("ref", ref)
-    _checks.check_same_device(query=query, ref=ref)
     if query.dtype != ref.dtype:
         raise TypeError(f"query ({query.dtype}) and ref ({ref.dtype}) must have the same dtype")
     _checks.check_offsets("query_offsets", query_offsets, query.device, query.shape[0])
     _checks.check_offsets("ref_offsets", ref_offsets, ref.device, ref.shape[0])
     if query_offsets.numel() != ref_offsets.numel():
         raise ValueError(f"query_offsets has {query_offsets.numel()} segments, ref_offsets {ref_offsets.numel()}")
-    if not isinstance(k, int) or k <= 0:
-        raise ValueError(f"k must be a positive integer, got {k!r}")
-    if not _backend.native():
-        return knn_reference(query, query_offsets, ref, ref_offsets, k)
-    return ops().knn(query.contiguous(), query_offsets.contiguous(), ref.contiguous(), ref_offsets.contiguous(), k)
 
 
 def knn_dense(query, ref, k):
     """kNN on dense batches query (B, M, 3), ref (B, N, 3): returns (idx (B, M, k) int64 local to
     each cloud, -1 past a short cloud; dist2 (B, M, k))."""
-    _checks.check_points("query", query, dims=3)
-    _checks.check_points("ref", ref, dims=3)
+    if not torch.compiler.is_compiling():
+        _checks.check_points("query", query, dims=3)
+        _checks.check_points("ref", ref, dims=3)
     if query.shape[0] != ref.shape[0]:
         raise ValueError(f"query has batch {query.shape[0]} but ref has batch {ref.shape[0]}")
     batch, m, _ = query.shape

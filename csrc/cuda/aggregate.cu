@@ -1,0 +1,417 @@
+// CUDA kernels of the fused neighbour aggregations (edge_relu_mean, gather_max,
+// gather_offset_linear) and their deterministic backward passes: scatters go through the inverse
+// map (gather_vec.cuh), reductions through fixed per-block partial sums and a second pass.
+#include <torch/library.h>
+
+#include "cuda/gather_vec.cuh"
+
+namespace msecnet {
+namespace cuda {
+namespace {
+
+// relu that keeps NaN visible (torch.relu(nan) = nan), as the CPU kernel.
+template <typename acc_t>
+__device__ __forceinline__ acc_t relu(acc_t d) {
+  return d < acc_t(0) ? acc_t(0) : d;
+}
+
+// The adaptive Laplacian: reads u[i] and its neighbours' rows once per pack (neighbours of one patch
+// stay in L2), writes out[i] once; the (n, k, C) differences never exist.
+template <typename T, int VEC>
+__global__ void __launch_bounds__(kThreads) edge_relu_mean_kernel(
+    const T* __restrict__ u, const int64_t* __restrict__ idx, T* __restrict__ out, int64_t n, int64_t k,
+    int64_t packs) {
+  using acc_t = at::opmath_type<T>;
+  MSECNET_FOR_ROW_PACKS(i, pack, n, packs) {
+    const Pack<T, VEC> ui = load_pack<T, VEC>(u + i * packs * VEC, pack);
+    acc_t acc[VEC] = {};
+    int64_t count = 0;
+    bool bad = false;
+    for (int64_t j = 0; j < k; ++j) {
+      const int64_t r = idx[i * k + j];
+      if (!usable_row(r, n, bad)) continue;
+      ++count;
+      const Pack<T, VEC> ur = load_pack<T, VEC>(u + r * packs * VEC, pack);
+#pragma unroll
+      for (int e = 0; e < VEC; ++e) acc[e] += relu(static_cast<acc_t>(ur.v[e]) - static_cast<acc_t>(ui.v[e]));
+    }
+    const acc_t denom = static_cast<acc_t>(count > 0 ? count : 1);
+    Pack<T, VEC> o;
+#pragma unroll
+    for (int e = 0; e < VEC; ++e) o.v[e] = static_cast<T>(acc[e] / denom);
+    store_pack<T, VEC>(out + i * packs * VEC, pack, o);
+    assert_rows_in_range(bad);
+  }
+}
+
+// grad_u[r] = -sum_{j: u[idx[r,j]] > u[r]} g[r]  +  sum_{slots (i, j) -> r: u[r] > u[i]} g[i],
+// g[i] = grad_out[i] / count[i]; the second sum runs over the inverse map in a fixed order.
+template <typename T, int VEC>
+__global__ void __launch_bounds__(kThreads) edge_relu_mean_backward_kernel(
+    const T* __restrict__ grad_out, const T* __restrict__ u, const int64_t* __restrict__ idx,
+    const int64_t* __restrict__ counts, const int64_t* __restrict__ order, const int64_t* __restrict__ row_ptr,
+    T* __restrict__ grad_u, int64_t n, int64_t k, int64_t packs) {
+  using acc_t = at::opmath_type<T>;
+  MSECNET_FOR_ROW_PACKS(r, pack, n, packs) {
+    const int64_t row = r * packs * VEC;
+    const Pack<T, VEC> ur = load_pack<T, VEC>(u + row, pack);
+    const Pack<T, VEC> gr = load_pack<T, VEC>(grad_out + row, pack);
+    const acc_t cr = static_cast<acc_t>(counts[r]);
+    acc_t acc[VEC] = {};
+    bool bad = false;
+    for (int64_t j = 0; j < k; ++j) {
+      const int64_t q = idx[r * k + j];
+      if (!usable_row(q, n, bad)) continue;
+      const Pack<T, VEC> uq = load_pack<T, VEC>(u + q * packs * VEC, pack);
+#pragma unroll
+      for (int e = 0; e < VEC; ++e) {
+        if (static_cast<acc_t>(uq.v[e]) - static_cast<acc_t>(ur.v[e]) > acc_t(0))
+          acc[e] -= static_cast<acc_t>(gr.v[e]) / cr;
+      }
+    }
+    const int64_t end = row_ptr[r + 1];
+    for (int64_t p = row_ptr[r]; p < end; ++p) {
+      const int64_t i = order[p] / k;
+      const Pack<T, VEC> ui = load_pack<T, VEC>(u + i * packs * VEC, pack);
+      const Pack<T, VEC> gi = load_pack<T, VEC>(grad_out + i * packs * VEC, pack);
+      const acc_t ci = static_cast<acc_t>(counts[i]);
+#pragma unroll
+      for (int e = 0; e < VEC; ++e) {
+        if (static_cast<acc_t>(ur.v[e]) - static_cast<acc_t>(ui.v[e]) > acc_t(0))
+          acc[e] += static_cast<acc_t>(gi.v[e]) / ci;
+      }
+    }
+    Pack<T, VEC> o;
+#pragma unroll
+    for (int e = 0; e < VEC; ++e) o.v[e] = static_cast<T>(acc[e]);
+    store_pack<T, VEC>(grad_u + row, pack, o);
+    assert_rows_in_range(bad);
+  }
+}
+
+// Max over valid neighbours; the first slot wins ties, NaN propagates; 0 and argmax -1 when none.
+template <typename T, int VEC>
+__global__ void __launch_bounds__(kThreads) gather_max_kernel(
+    const T* __restrict__ x, const int64_t* __restrict__ idx, T* __restrict__ values, int64_t* __restrict__ argmax,
+    int64_t m, int64_t k, int64_t n, int64_t packs) {
+  MSECNET_FOR_ROW_PACKS(i, pack, m, packs) {
+    Pack<T, VEC> best;
+    Pack<int64_t, VEC> arg;
+#pragma unroll
+    for (int e = 0; e < VEC; ++e) {
+      best.v[e] = T(0);
+      arg.v[e] = -1;
+    }
+    bool bad = false;
+    for (int64_t j = 0; j < k; ++j) {
+      const int64_t r = idx[i * k + j];
+      if (!usable_row(r, n, bad)) continue;
+      const Pack<T, VEC> v = load_pack<T, VEC>(x + r * packs * VEC, pack);
+#pragma unroll
+      for (int e = 0; e < VEC; ++e) {
+        const float a = static_cast<float>(v.v[e]), b = static_cast<float>(best.v[e]);
+        if (sizeof(T) == 8) {  // compare doubles as doubles
+          const double ad = static_cast<double>(v.v[e]), bd = static_cast<double>(best.v[e]);
+          if (arg.v[e] < 0 || ad > bd || (ad != ad && bd == bd)) { best.v[e] = v.v[e]; arg.v[e] = r; }
+        } else if (arg.v[e] < 0 || a > b || (a != a && b == b)) {
+          best.v[e] = v.v[e];
+          arg.v[e] = r;
+        }
+      }
+    }
+    store_pack<T, VEC>(values + i * packs * VEC, pack, best);
+    store_pack<int64_t, VEC>(argmax + i * packs * VEC, pack, arg);
+    assert_rows_in_range(bad);
+  }
+}
+
+// grad_x (flattened) element e = sum of grad_out over the positions whose argmax key is e, in
+// ascending position order (inverse map over keys argmax * C + c).
+template <typename T>
+__global__ void __launch_bounds__(kThreads) gather_max_backward_kernel(
+    const T* __restrict__ grad_out, const int64_t* __restrict__ order, const int64_t* __restrict__ row_ptr,
+    T* __restrict__ grad_x, int64_t total) {
+  using acc_t = at::opmath_type<T>;
+  for (int64_t e = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x; e < total;
+       e += static_cast<int64_t>(gridDim.x) * blockDim.x) {
+    acc_t acc = 0;
+    const int64_t end = row_ptr[e + 1];
+    for (int64_t p = row_ptr[e]; p < end; ++p) acc += static_cast<acc_t>(grad_out[order[p]]);
+    grad_x[e] = static_cast<T>(acc);
+  }
+}
+
+// out[s] = g[idx[s]] + offset[s] @ weight.T, zero rows on empty slots. wt is weight.T (3, C).
+template <typename T, int VEC>
+__global__ void __launch_bounds__(kThreads) gather_offset_linear_kernel(
+    const T* __restrict__ g, const int64_t* __restrict__ idx, const T* __restrict__ offset, const T* __restrict__ wt,
+    T* __restrict__ out, int64_t slots, int64_t n, int64_t packs) {
+  using acc_t = at::opmath_type<T>;
+  MSECNET_FOR_ROW_PACKS(s, pack, slots, packs) {
+    const int64_t r = idx[s];
+    bool bad = false;
+    Pack<T, VEC> o;
+    if (!usable_row(r, n, bad)) {
+#pragma unroll
+      for (int e = 0; e < VEC; ++e) o.v[e] = T(0);
+    } else {
+      const acc_t o0 = static_cast<acc_t>(offset[s * 3]), o1 = static_cast<acc_t>(offset[s * 3 + 1]),
+                  o2 = static_cast<acc_t>(offset[s * 3 + 2]);
+      const Pack<T, VEC> gr = load_pack<T, VEC>(g + r * packs * VEC, pack);
+      const Pack<T, VEC> w0 = load_pack<T, VEC>(wt, pack), w1 = load_pack<T, VEC>(wt + packs * VEC, pack),
+                         w2 = load_pack<T, VEC>(wt + 2 * packs * VEC, pack);
+#pragma unroll
+      for (int e = 0; e < VEC; ++e) {
+        const acc_t lin = o0 * static_cast<acc_t>(w0.v[e]) + o1 * static_cast<acc_t>(w1.v[e]) +
+                          o2 * static_cast<acc_t>(w2.v[e]);
+        o.v[e] = static_cast<T>(static_cast<acc_t>(gr.v[e]) + lin);
+      }
+    }
+    store_pack<T, VEC>(out + s * packs * VEC, pack, o);
+    assert_rows_in_range(bad);
+  }
+}
+
+// grad_offset[s, d] = <grad_out[s], wt[d]> on valid slots (0 elsewhere): one warp per slot.
+template <typename T, int VEC>
+__global__ void __launch_bounds__(kThreads) offset_grad_kernel(
+    const T* __restrict__ grad_out, const int64_t* __restrict__ idx, const T* __restrict__ wt,
+    T* __restrict__ grad_offset, int64_t slots, int64_t packs) {
+  using acc_t = at::opmath_type<T>;
+  const int lane = threadIdx.x % 32;
+  MSECNET_FOR_WARP_ITEMS(s, slots) {
+    acc_t d0 = 0, d1 = 0, d2 = 0;
+    if (idx[s] >= 0) {
+      for (int64_t pack = lane; pack < packs; pack += 32) {
+        const Pack<T, VEC> gv = load_pack<T, VEC>(grad_out + s * packs * VEC, pack);
+        const Pack<T, VEC> w0 = load_pack<T, VEC>(wt, pack), w1 = load_pack<T, VEC>(wt + packs * VEC, pack),
+                           w2 = load_pack<T, VEC>(wt + 2 * packs * VEC, pack);
+#pragma unroll
+        for (int e = 0; e < VEC; ++e) {
+          const acc_t gval = static_cast<acc_t>(gv.v[e]);
+          d0 += gval * static_cast<acc_t>(w0.v[e]);
+          d1 += gval * static_cast<acc_t>(w1.v[e]);
+          d2 += gval * static_cast<acc_t>(w2.v[e]);
+        }
+      }
+      d0 = warp_sum(d0);
+      d1 = warp_sum(d1);
+      d2 = warp_sum(d2);
+    }
+    if (lane == 0) {
+      grad_offset[s * 3] = static_cast<T>(d0);
+      grad_offset[s * 3 + 1] = static_cast<T>(d1);
+      grad_offset[s * 3 + 2] = static_cast<T>(d2);
+    }
+  }
+}
+
+// grad_weight, first pass: block (chunk, channel block) sums grad_out[s, c] * offset[s, d] over
+// its chunk of slots into partial[chunk, d, c] (acc_t). The chunking depends only on the sizes.
+template <typename T>
+__global__ void __launch_bounds__(kThreads) weight_grad_partial_kernel(
+    const T* __restrict__ grad_out, const int64_t* __restrict__ idx, const T* __restrict__ offset,
+    at::opmath_type<T>* __restrict__ partial, int64_t slots, int64_t C, int64_t chunk) {
+  using acc_t = at::opmath_type<T>;
+  const int64_t c = blockIdx.y * static_cast<int64_t>(blockDim.x) + threadIdx.x;
+  if (c >= C) return;
+  acc_t a0 = 0, a1 = 0, a2 = 0;
+  const int64_t end = std::min(slots, (blockIdx.x + 1) * chunk);
+  for (int64_t s = blockIdx.x * chunk; s < end; ++s) {
+    if (idx[s] < 0) continue;
+    const acc_t gval = static_cast<acc_t>(grad_out[s * C + c]);
+    a0 += gval * static_cast<acc_t>(offset[s * 3]);
+    a1 += gval * static_cast<acc_t>(offset[s * 3 + 1]);
+    a2 += gval * static_cast<acc_t>(offset[s * 3 + 2]);
+  }
+  acc_t* p = partial + blockIdx.x * 3 * C;
+  p[c] = a0;
+  p[C + c] = a1;
+  p[2 * C + c] = a2;
+}
+
+// Second pass: grad_weight[c, d] = sum over chunks (in order) of partial[chunk, d, c].
+template <typename T>
+__global__ void __launch_bounds__(kThreads) weight_grad_reduce_kernel(
+    const at::opmath_type<T>* __restrict__ partial, T* __restrict__ grad_weight, int64_t chunks, int64_t C) {
+  using acc_t = at::opmath_type<T>;
+  const int64_t e = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;  // e = d * C + c
+  if (e >= 3 * C) return;
+  acc_t acc = 0;
+  for (int64_t chunk = 0; chunk < chunks; ++chunk) acc += partial[chunk * 3 * C + e];
+  grad_weight[(e % C) * 3 + e / C] = static_cast<T>(acc);
+}
+
+unsigned flat_blocks(int64_t items) {
+  return static_cast<unsigned>(std::clamp<int64_t>((items + kThreads - 1) / kThreads, 1, kMaxBlocks));
+}
+
+at::Tensor edge_relu_mean_cuda(const at::Tensor& u, const at::Tensor& idx) {
+  check_neighbourhoods(u, idx);
+  const c10::cuda::CUDAGuard guard(u.device());
+  const int64_t n = u.size(0), C = u.size(1), k = idx.size(1);
+  at::Tensor out = at::empty_like(u);
+  if (n == 0 || C == 0) return out;
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, u.scalar_type(), "edge_relu_mean_cuda", [&] {
+    const scalar_t* U = u.const_data_ptr<scalar_t>();
+    scalar_t* O = out.mutable_data_ptr<scalar_t>();
+    with_pack_width<scalar_t>(packs_fit<scalar_t>(C, {U, O}), [&](auto width) {
+      constexpr int VEC = decltype(width)::value;
+      const RowTiles t = row_tiles(n, C / VEC);
+      edge_relu_mean_kernel<scalar_t, VEC><<<t.grid, t.block, 0, c10::cuda::getCurrentCUDAStream()>>>(
+          U, idx.const_data_ptr<int64_t>(), O, n, k, C / VEC);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    });
+  });
+  return out;
+}
+
+at::Tensor edge_relu_mean_backward_cuda(const at::Tensor& grad_out, const at::Tensor& u, const at::Tensor& idx) {
+  check_neighbourhoods(u, idx);
+  check_grad(grad_out, u.sizes(), u);
+  const c10::cuda::CUDAGuard guard(u.device());
+  const int64_t n = u.size(0), C = u.size(1), k = idx.size(1);
+  at::Tensor grad_u = at::empty_like(u);
+  if (n == 0 || C == 0) return grad_u;
+  const InverseMap inv = inverse_map(idx, n);
+  const at::Tensor counts = valid_counts(idx);
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, u.scalar_type(), "edge_relu_mean_backward_cuda", [&] {
+    const scalar_t* U = u.const_data_ptr<scalar_t>();
+    const scalar_t* G = grad_out.const_data_ptr<scalar_t>();
+    scalar_t* GU = grad_u.mutable_data_ptr<scalar_t>();
+    with_pack_width<scalar_t>(packs_fit<scalar_t>(C, {U, G, GU}), [&](auto width) {
+      constexpr int VEC = decltype(width)::value;
+      const RowTiles t = row_tiles(n, C / VEC);
+      edge_relu_mean_backward_kernel<scalar_t, VEC><<<t.grid, t.block, 0, c10::cuda::getCurrentCUDAStream()>>>(
+          G, U, idx.const_data_ptr<int64_t>(), counts.const_data_ptr<int64_t>(), inv.order.const_data_ptr<int64_t>(),
+          inv.row_ptr.const_data_ptr<int64_t>(), GU, n, k, C / VEC);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    });
+  });
+  return grad_u;
+}
+
+std::tuple<at::Tensor, at::Tensor> gather_max_cuda(const at::Tensor& x, const at::Tensor& idx) {
+  check_features(x, "x");
+  check_index(idx, x);
+  const c10::cuda::CUDAGuard guard(x.device());
+  const int64_t n = x.size(0), m = idx.size(0), k = idx.size(1), C = x.size(1);
+  at::Tensor values = at::empty({m, C}, x.options());
+  at::Tensor argmax = at::empty({m, C}, idx.options());
+  if (m == 0 || C == 0) return {values, argmax};
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(), "gather_max_cuda", [&] {
+    const scalar_t* X = x.const_data_ptr<scalar_t>();
+    scalar_t* V = values.mutable_data_ptr<scalar_t>();
+    int64_t* A = argmax.mutable_data_ptr<int64_t>();
+    with_pack_width<scalar_t>(packs_fit<scalar_t>(C, {X, V, A}), [&](auto width) {
+      constexpr int VEC = decltype(width)::value;
+      const RowTiles t = row_tiles(m, C / VEC);
+      gather_max_kernel<scalar_t, VEC><<<t.grid, t.block, 0, c10::cuda::getCurrentCUDAStream()>>>(
+          X, idx.const_data_ptr<int64_t>(), V, A, m, k, n, C / VEC);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    });
+  });
+  return {values, argmax};
+}
+
+at::Tensor gather_max_backward_cuda(const at::Tensor& grad_out, const at::Tensor& argmax, int64_t num_rows) {
+  check_gather_max_backward(grad_out, argmax, num_rows);
+  const c10::cuda::CUDAGuard guard(grad_out.device());
+  const int64_t C = grad_out.size(1);
+  at::Tensor grad_x = at::empty({num_rows, C}, grad_out.options());
+  const int64_t total = grad_x.numel();
+  if (total == 0) return grad_x;
+  // Keys of the flattened (m, C) positions: the grad_x element each one feeds, -1 for none.
+  const at::Tensor channel = at::arange(C, argmax.options());
+  const at::Tensor keys = at::where(argmax >= 0, argmax * C + channel, at::full({}, -1, argmax.options()));
+  const InverseMap inv = inverse_map(keys, total);
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, grad_out.scalar_type(), "gather_max_backward_cuda", [&] {
+    gather_max_backward_kernel<scalar_t><<<flat_blocks(total), kThreads, 0, c10::cuda::getCurrentCUDAStream()>>>(
+        grad_out.const_data_ptr<scalar_t>(), inv.order.const_data_ptr<int64_t>(), inv.row_ptr.const_data_ptr<int64_t>(),
+        grad_x.mutable_data_ptr<scalar_t>(), total);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  });
+  return grad_x;
+}
+
+at::Tensor gather_offset_linear_cuda(const at::Tensor& g, const at::Tensor& idx, const at::Tensor& offset,
+                                     const at::Tensor& weight) {
+  check_features(g, "g");
+  check_offset_linear(idx, offset, weight, g.size(1), g);
+  const c10::cuda::CUDAGuard guard(g.device());
+  const int64_t n = g.size(0), m = idx.size(0), k = idx.size(1), C = g.size(1), slots = m * k;
+  at::Tensor out = at::empty({m, k, C}, g.options());
+  if (slots == 0 || C == 0) return out;
+  const at::Tensor wt = weight.t().contiguous();
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, g.scalar_type(), "gather_offset_linear_cuda", [&] {
+    const scalar_t* Gf = g.const_data_ptr<scalar_t>();
+    const scalar_t* W = wt.const_data_ptr<scalar_t>();
+    scalar_t* O = out.mutable_data_ptr<scalar_t>();
+    with_pack_width<scalar_t>(packs_fit<scalar_t>(C, {Gf, W, O}), [&](auto width) {
+      constexpr int VEC = decltype(width)::value;
+      const RowTiles t = row_tiles(slots, C / VEC);
+      gather_offset_linear_kernel<scalar_t, VEC><<<t.grid, t.block, 0, c10::cuda::getCurrentCUDAStream()>>>(
+          Gf, idx.const_data_ptr<int64_t>(), offset.const_data_ptr<scalar_t>(), W, O, slots, n, C / VEC);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    });
+  });
+  return out;
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> gather_offset_linear_backward_cuda(
+    const at::Tensor& grad_out, const at::Tensor& idx, const at::Tensor& offset, const at::Tensor& weight,
+    int64_t num_rows) {
+  MSECNET_CHECK(num_rows >= 0, "num_rows must be non-negative, got ", num_rows);
+  MSECNET_CHECK(grad_out.dim() == 3, "grad_out must have shape (m, k, C), got ", grad_out.sizes());
+  check_offset_linear(idx, offset, weight, grad_out.size(2), grad_out);
+  check_grad(grad_out, {idx.size(0), idx.size(1), weight.size(0)}, offset);
+  const c10::cuda::CUDAGuard guard(grad_out.device());
+  const int64_t k = idx.size(1), C = weight.size(0), slots = idx.numel();
+  at::Tensor grad_g = at::zeros({num_rows, C}, grad_out.options());
+  at::Tensor grad_offset = at::zeros_like(offset);
+  at::Tensor grad_weight = at::zeros_like(weight);
+  if (slots == 0 || C == 0) return {grad_g, grad_offset, grad_weight};
+  inverse_gather_sum(grad_out.view({slots, C}), at::Tensor(), inverse_map(idx, num_rows), grad_g, 1);
+  // At most 512 chunks of at least 64 slots: partials stay small (<= 512 x 3 x C) and each block
+  // has enough slots to amortise its start.
+  const int64_t chunk = std::max<int64_t>(64, (slots + 511) / 512);
+  const int64_t chunks = (slots + chunk - 1) / chunk;
+  const at::Tensor wt = weight.t().contiguous();
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, grad_out.scalar_type(),
+                                  "gather_offset_linear_backward_cuda", [&] {
+    using acc_t = at::opmath_type<scalar_t>;
+    const scalar_t* G = grad_out.const_data_ptr<scalar_t>();
+    const scalar_t* W = wt.const_data_ptr<scalar_t>();
+    const int64_t* I = idx.const_data_ptr<int64_t>();
+    const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
+    with_pack_width<scalar_t>(packs_fit<scalar_t>(C, {G, W}), [&](auto width) {
+      constexpr int VEC = decltype(width)::value;
+      offset_grad_kernel<scalar_t, VEC><<<warp_blocks(slots), kThreads, 0, stream>>>(
+          G, I, W, grad_offset.mutable_data_ptr<scalar_t>(), slots, C / VEC);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    });
+    at::Tensor partial = at::empty({chunks, 3, C}, grad_out.options().dtype(c10::CppTypeToScalarType<acc_t>::value));
+    const dim3 grid(static_cast<unsigned>(chunks), static_cast<unsigned>((C + kThreads - 1) / kThreads));
+    weight_grad_partial_kernel<scalar_t><<<grid, kThreads, 0, stream>>>(
+        G, I, offset.const_data_ptr<scalar_t>(), partial.mutable_data_ptr<acc_t>(), slots, C, chunk);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+    weight_grad_reduce_kernel<scalar_t><<<flat_blocks(3 * C), kThreads, 0, stream>>>(
+        partial.const_data_ptr<acc_t>(), grad_weight.mutable_data_ptr<scalar_t>(), chunks, C);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  });
+  return {grad_g, grad_offset, grad_weight};
+}
+
+}  // namespace
+}  // namespace cuda
+
+TORCH_LIBRARY_IMPL(msecnet, CUDA, m) {
+  m.impl("edge_relu_mean", &cuda::edge_relu_mean_cuda);
+  m.impl("edge_relu_mean_backward", &cuda::edge_relu_mean_backward_cuda);
+  m.impl("gather_max", &cuda::gather_max_cuda);
+  m.impl("gather_max_backward", &cuda::gather_max_backward_cuda);
+  m.impl("gather_offset_linear", &cuda::gather_offset_linear_cuda);
+  m.impl("gather_offset_linear_backward", &cuda::gather_offset_linear_backward_cuda);
+}
+
+}  // namespace msecnet

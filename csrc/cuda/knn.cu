@@ -1,0 +1,587 @@
+// k nearest neighbours on CUDA (msecnet::knn; semantics in msecnet/ops/neighbors.py).
+//
+// Every path orders candidates by the key (squared distance, ref row), so CPU and CUDA agree
+// exactly and ties go to the lowest row. Distances are fp32 with rounded, uncontracted operations
+// (__fmul_rn / __fadd_rn), the bits of the reference's dx*dx + dy*dy + dz*dz.
+//
+//  * Small segments (<= kBruteMax ref points): a block per tile of up to 128 queries of one
+//    segment streams the segment's refs through shared memory.
+//  * Large segments: a uniform grid per segment (csrc/cpu/knn_grid.h), built on the device with a
+//    counting sort (bounding box -> cell counts -> scan -> scatter), then searched ring by ring.
+//  * k <= 32: each thread keeps its query's K-best list in registers (K = 4, 9, 16 or 32 >= k).
+//  * k > 32: a warp per query selects the k smallest 64-bit keys (distance bits << 32 | row) with
+//    an 8-bit radix select over its candidates (the whole segment, or the grid cells within a
+//    radius that provably holds k points), writes them unsorted, and one segmented sort orders
+//    every row. No k limit; scratch is one int64 per output slot.
+// The host reads both offset arrays once (one device->host copy per call) to plan tiles and size
+// the grid; nothing else waits on the device.
+#include <c10/cuda/CUDAException.h>
+#include <c10/cuda/CUDAGuard.h>
+#include <c10/cuda/CUDAStream.h>
+#include <torch/library.h>
+
+#include <cstring>
+#include <limits>
+#include <type_traits>
+#include <vector>
+
+#include "common.h"
+#include "cpu/knn_grid.h"
+
+namespace msecnet {
+namespace {
+
+constexpr int64_t kBruteMax = 4096;   // ref points per segment up to which brute force is used
+constexpr int64_t kBruteRatio = 8;    // ... or fewer than kBruteRatio * k
+constexpr int kTileQueries = 128;     // queries per block (one thread each) for k <= 32
+constexpr int kChunk = 1024;          // ref points staged in shared memory at a time
+constexpr int kWarpsPerBlock = 8;     // queries per block (one warp each) for k > 32
+constexpr int64_t kSmallKMax = 32;
+constexpr int64_t kNoKey = std::numeric_limits<int64_t>::max();
+
+bool use_grid(int64_t num_ref, int64_t k) { return num_ref > kBruteMax && num_ref > kBruteRatio * k; }
+
+// A tile: queries q0 .. q1 - 1 of one segment; `a, b` = its ref rows r0, r1 (brute force) or
+// (grid number, unused) for grid segments.
+struct Tile {
+  int32_t q0, q1, a, b;
+};
+
+// A large segment's grid: ref rows r0 .. r1 - 1, cells cell_base .. in the shared cell arrays.
+struct GridSegment {
+  int32_t r0, r1, cell_base, pad;
+};
+
+__device__ __forceinline__ float dist2(const float q[3], float x, float y, float z) {
+  const float dx = __fsub_rn(q[0], x), dy = __fsub_rn(q[1], y), dz = __fsub_rn(q[2], z);
+  return __fadd_rn(__fadd_rn(__fmul_rn(dx, dx), __fmul_rn(dy, dy)), __fmul_rn(dz, dz));
+}
+
+__device__ __forceinline__ bool key_less(float d, int32_t i, float d2, int32_t i2) {
+  return d < d2 || (d == d2 && i < i2);
+}
+
+// ---------------------------------------------------------------------------------------------
+// k <= 32: per-thread sorted lists in registers (fully unrolled, so no local memory).
+template <int K>
+struct RegList {
+  float d[K];
+  int32_t i[K];
+  __device__ void init() {
+#pragma unroll
+    for (int j = 0; j < K; ++j) { d[j] = INFINITY; i[j] = INT32_MAX; }
+  }
+  __device__ float bound() const { return d[K - 1]; }
+  __device__ void offer(float dc, int32_t ic) {
+    if (!key_less(dc, ic, d[K - 1], i[K - 1])) return;
+    d[K - 1] = dc;
+    i[K - 1] = ic;
+#pragma unroll
+    for (int j = K - 1; j > 0; --j) {
+      if (key_less(d[j], i[j], d[j - 1], i[j - 1])) {
+        const float td = d[j]; d[j] = d[j - 1]; d[j - 1] = td;
+        const int32_t ti = i[j]; i[j] = i[j - 1]; i[j - 1] = ti;
+      }
+    }
+  }
+  __device__ void write(int64_t k, int64_t row, int64_t* idx, float* dist) const {
+#pragma unroll
+    for (int j = 0; j < K; ++j) {
+      if (j < k && i[j] != INT32_MAX) {
+        idx[row * k + j] = i[j];
+        dist[row * k + j] = d[j];
+      }
+    }
+  }
+};
+
+template <typename scalar_t>
+__device__ __forceinline__ void load_point(const scalar_t* p, int64_t row, float out[3]) {
+  out[0] = static_cast<float>(p[3 * row]);
+  out[1] = static_cast<float>(p[3 * row + 1]);
+  out[2] = static_cast<float>(p[3 * row + 2]);
+}
+
+template <typename scalar_t, int K>
+__global__ void __launch_bounds__(kTileQueries) brute_small_k(const scalar_t* __restrict__ query,
+                                                              const scalar_t* __restrict__ ref,
+                                                              const Tile* __restrict__ tiles, int64_t k,
+                                                              int64_t* __restrict__ idx, float* __restrict__ dist) {
+  __shared__ float sx[kChunk], sy[kChunk], sz[kChunk];
+  const Tile t = tiles[blockIdx.x];
+  const int64_t row = (int64_t)t.q0 + threadIdx.x;
+  const bool active = row < t.q1;
+  float q[3] = {0.f, 0.f, 0.f};
+  if (active) load_point(query, row, q);
+  RegList<K> list;
+  list.init();
+  for (int32_t c0 = t.a; c0 < t.b; c0 += kChunk) {
+    const int32_t n = min(kChunk, t.b - c0);
+    __syncthreads();
+    for (int j = threadIdx.x; j < n; j += blockDim.x) {
+      float p[3];
+      load_point(ref, (int64_t)c0 + j, p);
+      sx[j] = p[0]; sy[j] = p[1]; sz[j] = p[2];
+    }
+    __syncthreads();
+    if (active) {
+      for (int j = 0; j < n; ++j) {
+        const float d = dist2(q, sx[j], sy[j], sz[j]);
+        if (d <= list.bound()) list.offer(d, c0 + j);
+      }
+    }
+  }
+  if (active) list.write(k, row, idx, dist);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Grid build: bounding box and shape per large segment, then a counting sort of its points.
+template <typename scalar_t>
+__global__ void __launch_bounds__(256) grid_shape(const scalar_t* __restrict__ ref, const GridSegment* __restrict__ segs,
+                                                  int64_t k, knn_grid::Shape* __restrict__ shapes) {
+  __shared__ float lo[3][256], hi[3][256];
+  const GridSegment g = segs[blockIdx.x];
+  float l[3] = {INFINITY, INFINITY, INFINITY}, h[3] = {-INFINITY, -INFINITY, -INFINITY};
+  for (int64_t p = (int64_t)g.r0 + threadIdx.x; p < g.r1; p += blockDim.x) {
+    float x[3];
+    load_point(ref, p, x);
+    for (int a = 0; a < 3; ++a) { l[a] = fminf(l[a], x[a]); h[a] = fmaxf(h[a], x[a]); }
+  }
+  for (int a = 0; a < 3; ++a) { lo[a][threadIdx.x] = l[a]; hi[a][threadIdx.x] = h[a]; }
+  for (int w = blockDim.x / 2; w > 0; w /= 2) {
+    __syncthreads();
+    if (threadIdx.x < w)
+      for (int a = 0; a < 3; ++a) {
+        lo[a][threadIdx.x] = fminf(lo[a][threadIdx.x], lo[a][threadIdx.x + w]);
+        hi[a][threadIdx.x] = fmaxf(hi[a][threadIdx.x], hi[a][threadIdx.x + w]);
+      }
+  }
+  if (threadIdx.x == 0) {
+    const float bl[3] = {lo[0][0], lo[1][0], lo[2][0]}, bh[3] = {hi[0][0], hi[1][0], hi[2][0]};
+    shapes[blockIdx.x] = knn_grid::make_shape(bl, bh, (int64_t)g.r1 - g.r0, k);
+  }
+}
+
+template <typename scalar_t>
+__device__ __forceinline__ int32_t point_cell(const knn_grid::Shape& s, const float x[3]) {
+  return (int32_t)knn_grid::cell_id(s, knn_grid::cell_coord(s, 0, x[0]), knn_grid::cell_coord(s, 1, x[1]),
+                                    knn_grid::cell_coord(s, 2, x[2]));
+}
+
+// blockIdx.y = grid segment; pass 0 counts points per cell, pass 1 scatters them (order within a
+// cell is arbitrary: every comparison downstream uses the full (distance, row) key).
+template <typename scalar_t, bool kScatter>
+__global__ void __launch_bounds__(256) grid_fill(const scalar_t* __restrict__ ref, const GridSegment* __restrict__ segs,
+                                                 const knn_grid::Shape* __restrict__ shapes, int32_t* __restrict__ counter,
+                                                 float4* __restrict__ sorted) {
+  const GridSegment g = segs[blockIdx.y];
+  const knn_grid::Shape s = shapes[blockIdx.y];
+  for (int64_t p = (int64_t)g.r0 + blockIdx.x * (int64_t)blockDim.x + threadIdx.x; p < g.r1;
+       p += (int64_t)gridDim.x * blockDim.x) {
+    float x[3];
+    load_point(ref, p, x);
+    const int32_t cell = g.cell_base + point_cell<scalar_t>(s, x);
+    const int32_t slot = atomicAdd(&counter[cell], 1);
+    if (kScatter) sorted[slot] = make_float4(x[0], x[1], x[2], __int_as_float((int32_t)p));
+  }
+}
+
+// Ring search for k <= 32: thread per query.
+template <typename scalar_t, int K>
+__global__ void __launch_bounds__(kTileQueries) grid_small_k(const scalar_t* __restrict__ query,
+                                                             const Tile* __restrict__ tiles,
+                                                             const GridSegment* __restrict__ segs,
+                                                             const knn_grid::Shape* __restrict__ shapes,
+                                                             const int32_t* __restrict__ cell_start,
+                                                             const float4* __restrict__ sorted, int64_t k,
+                                                             int64_t* __restrict__ idx, float* __restrict__ dist) {
+  const Tile t = tiles[blockIdx.x];
+  const int64_t row = (int64_t)t.q0 + threadIdx.x;
+  if (row >= t.q1) return;
+  const knn_grid::Shape s = shapes[t.a];
+  const int32_t* start = cell_start + segs[t.a].cell_base;
+  float q[3];
+  load_point(query, row, q);
+  const int32_t c[3] = {knn_grid::cell_coord(s, 0, q[0]), knn_grid::cell_coord(s, 1, q[1]),
+                        knn_grid::cell_coord(s, 2, q[2])};
+  const float slk = knn_grid::slack(s, q);
+  RegList<K> list;
+  list.init();
+  for (int32_t r = 0;; ++r) {
+    const int32_t z0 = max(c[2] - r, 0), z1 = min(c[2] + r, s.dims[2] - 1);
+    const int32_t y0 = max(c[1] - r, 0), y1 = min(c[1] + r, s.dims[1] - 1);
+    for (int32_t z = z0; z <= z1; ++z) {
+      const float gz = knn_grid::slab_gap(s, 2, q[2], z, z, slk);
+      for (int32_t y = y0; y <= y1; ++y) {
+        const float gy = knn_grid::slab_gap(s, 1, q[1], y, y, slk);
+        const float gyz = gz * gz + gy * gy;
+        if (gyz > list.bound()) continue;
+        const bool whole_row = z == c[2] - r || z == c[2] + r || y == c[1] - r || y == c[1] + r;
+        const int32_t step = whole_row ? 1 : 2 * r;
+        for (int32_t x = c[0] - r; x <= c[0] + r; x += step) {
+          if (x < 0 || x >= s.dims[0]) continue;
+          const float gx = knn_grid::slab_gap(s, 0, q[0], x, x, slk);
+          if (gyz + gx * gx > list.bound()) continue;
+          const int64_t cell = knn_grid::cell_id(s, x, y, z);
+          for (int32_t p = start[cell]; p < start[cell + 1]; ++p) {
+            const float4 v = sorted[p];
+            const float d = dist2(q, v.x, v.y, v.z);
+            if (d <= list.bound()) list.offer(d, __float_as_int(v.w));
+          }
+        }
+      }
+    }
+    if (knn_grid::cube_covers_grid(s, c, r)) break;
+    if (knn_grid::outside_bound2(s, q, c, r, slk) > list.bound()) break;
+  }
+  list.write(k, row, idx, dist);
+}
+
+// ---------------------------------------------------------------------------------------------
+// k > 32: warp per query, radix select over 64-bit keys.
+__device__ __forceinline__ uint64_t make_key(float d, int32_t row) {
+  return ((uint64_t)__float_as_uint(d) << 32) | (uint32_t)row;
+}
+
+// Candidates of one query, visited by a whole warp in lockstep (uniform trip counts, so
+// fn(valid, key) may use warp collectives). Brute force: all refs of the segment.
+template <typename scalar_t>
+struct SegmentCandidates {
+  const scalar_t* ref;
+  int32_t r0, r1;
+  template <typename Fn>
+  __device__ void visit(const float q[3], int lane, Fn&& fn) const {
+    for (int32_t base = r0; base < r1; base += 32) {
+      const int32_t p = base + lane;
+      const bool valid = p < r1;
+      float x[3] = {0.f, 0.f, 0.f};
+      if (valid) load_point(ref, p, x);
+      fn(valid, make_key(dist2(q, x[0], x[1], x[2]), p));
+    }
+  }
+};
+
+// Grid: points within radius rho (rho2 = rho^2) of the query, cell rows z, y over [lo, hi].
+struct GridCandidates {
+  const int32_t* start;
+  const float4* sorted;
+  knn_grid::Shape s;
+  int32_t lo[3], hi[3];
+  float rho2;
+  template <typename Fn>
+  __device__ void visit(const float q[3], int lane, Fn&& fn) const {
+    for (int32_t z = lo[2]; z <= hi[2]; ++z)
+      for (int32_t y = lo[1]; y <= hi[1]; ++y) {
+        const int32_t p0 = start[knn_grid::cell_id(s, lo[0], y, z)];
+        const int32_t p1 = start[knn_grid::cell_id(s, hi[0], y, z) + 1];
+        for (int32_t base = p0; base < p1; base += 32) {
+          const int32_t p = base + lane;
+          float4 v = make_float4(0.f, 0.f, 0.f, 0.f);
+          if (p < p1) v = sorted[p];
+          const float d = dist2(q, v.x, v.y, v.z);
+          fn(p < p1 && d <= rho2, make_key(d, __float_as_int(v.w)));
+        }
+      }
+  }
+};
+
+// Writes the k smallest candidate keys of one query (unsorted) into keys[0 .. min(k, count)).
+template <typename Candidates>
+__device__ void select_keys(const Candidates& cand, const float q[3], int64_t k, int32_t* hist,
+                            int64_t* __restrict__ keys) {
+  const int lane = threadIdx.x & 31;
+  uint64_t prefix = 0, mask = 0;
+  int64_t remaining = k;
+  for (int shift = 56; shift >= 0; shift -= 8) {
+    for (int b = lane; b < 256; b += 32) hist[b] = 0;
+    __syncwarp();
+    cand.visit(q, lane, [&](bool valid, uint64_t key) {
+      if (valid && (key & mask) == prefix) atomicAdd(&hist[(key >> shift) & 255], 1);
+    });
+    __syncwarp();
+    int32_t c[8], sum = 0;
+#pragma unroll
+    for (int j = 0; j < 8; ++j) { c[j] = hist[lane * 8 + j]; sum += c[j]; }
+    int64_t incl = sum;
+#pragma unroll
+    for (int o = 1; o < 32; o <<= 1) {
+      const int64_t v = __shfl_up_sync(0xffffffffu, incl, o);
+      if (lane >= o) incl += v;
+    }
+    const int64_t total = __shfl_sync(0xffffffffu, incl, 31);
+    __syncwarp();
+    if (shift == 56 && total <= remaining) break;  // at most k candidates: take them all
+    const int64_t excl = incl - sum;
+    const unsigned owner = __ballot_sync(0xffffffffu, excl < remaining && remaining <= incl);
+    const int src = __ffs(owner) - 1;
+    int digit = 0;
+    int64_t before = excl, in_bin = 0;
+    if (lane == src) {
+#pragma unroll
+      for (int j = 0; j < 8; ++j) {
+        if (in_bin == 0 && before + c[j] >= remaining) { digit = lane * 8 + j; in_bin = c[j]; }
+        else if (in_bin == 0) before += c[j];
+      }
+    }
+    digit = __shfl_sync(0xffffffffu, digit, src);
+    before = __shfl_sync(0xffffffffu, before, src);
+    in_bin = __shfl_sync(0xffffffffu, in_bin, src);
+    remaining -= before;
+    prefix |= (uint64_t)digit << shift;
+    mask |= (uint64_t)255 << shift;
+    if (in_bin == remaining) break;  // every key with this prefix is in
+  }
+  int64_t written = 0;
+  cand.visit(q, lane, [&](bool valid, uint64_t key) {
+    const bool take = valid && (key & mask) <= prefix;
+    const unsigned ballot = __ballot_sync(0xffffffffu, take);
+    if (take) keys[written + __popc(ballot & ((1u << lane) - 1u))] = (int64_t)key;
+    written += __popc(ballot);
+  });
+}
+
+template <typename scalar_t>
+__global__ void __launch_bounds__(32 * kWarpsPerBlock) select_large_k(
+    const scalar_t* __restrict__ query, const scalar_t* __restrict__ ref, const Tile* __restrict__ tiles,
+    const GridSegment* __restrict__ segs, const knn_grid::Shape* __restrict__ shapes,
+    const int32_t* __restrict__ cell_start, const float4* __restrict__ sorted, bool grid, int64_t k,
+    int64_t* __restrict__ keys) {
+  __shared__ int32_t hist[kWarpsPerBlock][256];
+  const Tile t = tiles[blockIdx.x];
+  const int warp = threadIdx.x / 32, lane = threadIdx.x & 31;
+  const int64_t row = (int64_t)t.q0 + warp;
+  if (row >= t.q1) return;  // whole warps leave together
+  float q[3];
+  load_point(query, row, q);
+  if (!grid) {
+    select_keys(SegmentCandidates<scalar_t>{ref, t.a, t.b}, q, k, hist[warp], keys + row * k);
+    return;
+  }
+  GridCandidates cand;
+  cand.s = shapes[t.a];
+  cand.start = cell_start + segs[t.a].cell_base;
+  cand.sorted = sorted;
+  const knn_grid::Shape& s = cand.s;
+  const int32_t c[3] = {knn_grid::cell_coord(s, 0, q[0]), knn_grid::cell_coord(s, 1, q[1]),
+                        knn_grid::cell_coord(s, 2, q[2])};
+  const float slk = knn_grid::slack(s, q);
+  // Smallest cube of cells around the query's cell holding >= k points (or the whole grid).
+  int32_t r = 0;
+  for (;; ++r) {
+    const int32_t x0 = max(c[0] - r, 0), x1 = min(c[0] + r, s.dims[0] - 1);
+    const int32_t y0 = max(c[1] - r, 0), y1 = min(c[1] + r, s.dims[1] - 1);
+    const int32_t z0 = max(c[2] - r, 0), z1 = min(c[2] + r, s.dims[2] - 1);
+    const int32_t ny = y1 - y0 + 1, rows = ny * (z1 - z0 + 1);
+    int64_t count = 0;
+    for (int32_t j = lane; j < rows; j += 32) {
+      const int32_t y = y0 + j % ny, z = z0 + j / ny;
+      count += cand.start[knn_grid::cell_id(s, x1, y, z) + 1] - cand.start[knn_grid::cell_id(s, x0, y, z)];
+    }
+#pragma unroll
+    for (int o = 16; o > 0; o >>= 1) count += __shfl_xor_sync(0xffffffffu, count, o);
+    if (count >= k || knn_grid::cube_covers_grid(s, c, r)) break;
+  }
+  // Its points lie within rho of the query (farthest corner of the cube, widened by the slack),
+  // so the k nearest do too; the candidates are the points within rho.
+  float rho2 = 0.f;
+  for (int a = 0; a < 3; ++a) {
+    const float lo = s.origin[a] + (float)max(c[a] - r, 0) * s.h - slk;
+    const float hi = s.origin[a] + (float)(min(c[a] + r, s.dims[a] - 1) + 1) * s.h + slk;
+    const float g = fmaxf(fabsf(q[a] - lo), fabsf(hi - q[a]));
+    rho2 += g * g;
+  }
+  rho2 *= 1.0001f;
+  const float rho = sqrtf(rho2) + slk;
+  for (int a = 0; a < 3; ++a) {
+    cand.lo[a] = knn_grid::cell_coord(s, a, q[a] - rho);
+    cand.hi[a] = knn_grid::cell_coord(s, a, q[a] + rho);
+  }
+  cand.rho2 = rho2;
+  select_keys(cand, q, k, hist[warp], keys + row * k);
+}
+
+__global__ void decode_keys(const int64_t* __restrict__ keys, int64_t total, int64_t* __restrict__ idx,
+                            float* __restrict__ dist) {
+  for (int64_t j = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; j < total; j += (int64_t)gridDim.x * blockDim.x) {
+    const int64_t key = keys[j];
+    if (key == kNoKey) continue;
+    idx[j] = key & 0xffffffff;
+    dist[j] = __uint_as_float((uint32_t)(key >> 32));
+  }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Host side.
+// Calls fn(scalar_t{}) for the CUDA point dtypes (float64 is refused before this).
+template <typename Fn>
+void dispatch_points(at::ScalarType st, Fn&& fn) {
+  switch (st) {
+    case at::kFloat: fn(float{}); break;
+    case at::kHalf: fn(at::Half{}); break;
+    case at::kBFloat16: fn(at::BFloat16{}); break;
+    default: MSECNET_CHECK(false, "unsupported dtype ", st);
+  }
+}
+
+template <typename T>
+at::Tensor upload(const std::vector<T>& host, const at::Device& device) {
+  static_assert(sizeof(T) % sizeof(int32_t) == 0, "tables are int32 records");
+  const int64_t words = (int64_t)(host.size() * sizeof(T) / sizeof(int32_t));
+  auto staged = at::empty({words}, at::TensorOptions().dtype(at::kInt).pinned_memory(true));
+  if (words) std::memcpy(staged.data_ptr<int32_t>(), host.data(), words * sizeof(int32_t));
+  return staged.to(device, /*non_blocking=*/true);
+}
+
+void add_tiles(std::vector<Tile>& tiles, int64_t q0, int64_t q1, int32_t a, int32_t b, int per_tile) {
+  for (int64_t t = q0; t < q1; t += per_tile)
+    tiles.push_back({(int32_t)t, (int32_t)std::min<int64_t>(t + per_tile, q1), a, b});
+}
+
+template <typename scalar_t>
+void launch_small_k(int64_t k, const scalar_t* q, const scalar_t* r, const at::Tensor& brute_tiles, int64_t nb,
+                    const at::Tensor& grid_tiles, int64_t ng, const GridSegment* segs, const knn_grid::Shape* shapes,
+                    const int32_t* start, const float4* sorted, int64_t* idx, float* dist, cudaStream_t stream) {
+  auto launch = [&](auto kconst) {
+    constexpr int K = decltype(kconst)::value;
+    if (nb) {
+      brute_small_k<scalar_t, K><<<nb, kTileQueries, 0, stream>>>(
+          q, r, reinterpret_cast<const Tile*>(brute_tiles.data_ptr<int32_t>()), k, idx, dist);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    }
+    if (ng) {
+      grid_small_k<scalar_t, K><<<ng, kTileQueries, 0, stream>>>(
+          q, reinterpret_cast<const Tile*>(grid_tiles.data_ptr<int32_t>()), segs, shapes, start, sorted, k, idx, dist);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    }
+  };
+  if (k <= 4) launch(std::integral_constant<int, 4>());
+  else if (k <= 9) launch(std::integral_constant<int, 9>());
+  else if (k <= 16) launch(std::integral_constant<int, 16>());
+  else launch(std::integral_constant<int, 32>());
+}
+
+std::tuple<at::Tensor, at::Tensor> knn_cuda(const at::Tensor& query, const at::Tensor& query_offsets,
+                                            const at::Tensor& ref, const at::Tensor& ref_offsets, int64_t k) {
+  check_points(query, "query");
+  check_points(ref, "ref");
+  MSECNET_CHECK(query.device() == ref.device(), "query is on ", query.device(), " but ref is on ", ref.device());
+  MSECNET_CHECK(query.scalar_type() == ref.scalar_type(), "query (", query.scalar_type(), ") and ref (",
+                ref.scalar_type(), ") must have the same dtype");
+  const auto st = query.scalar_type();
+  MSECNET_CHECK(st == at::kFloat || st == at::kHalf || st == at::kBFloat16,
+                "knn on CUDA takes float32, float16 or bfloat16 points, got ", st,
+                " (run float64 on the CPU or convert to float32)");
+  check_offsets(query_offsets, "query_offsets", query);
+  check_offsets(ref_offsets, "ref_offsets", ref);
+  MSECNET_CHECK(query_offsets.numel() == ref_offsets.numel(), "query_offsets has ", query_offsets.numel(),
+                " segments but ref_offsets has ", ref_offsets.numel());
+  MSECNET_CHECK(k > 0, "k must be positive, got ", k);
+  MSECNET_CHECK(query.size(0) < INT32_MAX && ref.size(0) < INT32_MAX, "knn takes fewer than 2^31 points");
+  const c10::cuda::CUDAGuard guard(query.device());
+  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream().stream();
+
+  const int64_t m = query.size(0), segments = query_offsets.numel();
+  auto idx = at::full({m, k}, -1, query.options().dtype(at::kLong));
+  auto dist = at::full({m, k}, std::numeric_limits<float>::infinity(), query.options().dtype(at::kFloat));
+  if (m == 0 || ref.size(0) == 0) return {idx, dist};
+
+  // The one device->host copy: both offset arrays, to plan tiles and grids.
+  const auto offsets = at::cat({query_offsets, ref_offsets}).cpu();
+  const int32_t* qoff = offsets.data_ptr<int32_t>();
+  const int32_t* roff = qoff + segments;
+  const bool small_k = k <= kSmallKMax;
+  const int per_tile = small_k ? kTileQueries : kWarpsPerBlock;
+  std::vector<Tile> brute, gridq;
+  std::vector<GridSegment> segs;
+  int64_t cells = 0, prev_q = 0, prev_r = 0;
+  for (int64_t s = 0; s < segments; ++s) {
+    const int64_t q0 = s ? qoff[s - 1] : 0, q1 = qoff[s], r0 = s ? roff[s - 1] : 0, r1 = roff[s];
+    MSECNET_CHECK(q1 >= prev_q && r1 >= prev_r, "offsets must be non-decreasing cumulative segment ends (segment ", s, ")");
+    prev_q = q1;
+    prev_r = r1;
+    if (q0 == q1 || r0 == r1) continue;
+    if (!use_grid(r1 - r0, k)) {
+      add_tiles(brute, q0, q1, (int32_t)r0, (int32_t)r1, per_tile);
+    } else {
+      add_tiles(gridq, q0, q1, (int32_t)segs.size(), 0, per_tile);
+      segs.push_back({(int32_t)r0, (int32_t)r1, (int32_t)cells, 0});
+      cells += knn_grid::max_cells(r1 - r0, k) + 1;
+    }
+  }
+  MSECNET_CHECK(prev_q == m, "query_offsets must end at the number of query rows (", m, "), got ", prev_q);
+  MSECNET_CHECK(prev_r == ref.size(0), "ref_offsets must end at the number of ref rows (", ref.size(0), "), got ", prev_r);
+  MSECNET_CHECK(cells < INT32_MAX, "too many grid cells");
+
+  const auto device = query.device();
+  const auto brute_tiles = upload(brute, device);
+  const auto grid_tiles = upload(gridq, device);
+  const auto seg_table = upload(segs, device);
+  const GridSegment* seg_ptr = reinterpret_cast<const GridSegment*>(seg_table.data_ptr<int32_t>());
+  const int64_t ng = (int64_t)segs.size();
+  at::Tensor shapes, cell_start, sorted;
+  if (ng) {
+    int64_t max_rows = 0;
+    for (const auto& g : segs) max_rows = std::max<int64_t>(max_rows, g.r1 - g.r0);
+    shapes = at::empty({ng * (int64_t)sizeof(knn_grid::Shape)}, query.options().dtype(at::kByte));
+    auto counter = at::zeros({cells}, query.options().dtype(at::kInt));
+    sorted = at::empty({ref.size(0) * 4}, query.options().dtype(at::kFloat));
+    auto* shape_ptr = reinterpret_cast<knn_grid::Shape*>(shapes.data_ptr<uint8_t>());
+    const dim3 fill_grid((unsigned)std::min<int64_t>((max_rows + 255) / 256, 4096), (unsigned)ng);
+    dispatch_points(st, [&](auto tag) {
+      using scalar_t = decltype(tag);
+      const scalar_t* r = ref.data_ptr<scalar_t>();
+      grid_shape<scalar_t><<<ng, 256, 0, stream>>>(r, seg_ptr, k, shape_ptr);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+      grid_fill<scalar_t, false><<<fill_grid, 256, 0, stream>>>(r, seg_ptr, shape_ptr, counter.data_ptr<int32_t>(), nullptr);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+      cell_start = at::zeros({cells + 1}, counter.options());
+      cell_start.narrow(0, 1, cells).copy_(counter.cumsum(0, at::kInt));
+      auto cursor = cell_start.narrow(0, 0, cells).clone();
+      grid_fill<scalar_t, true><<<fill_grid, 256, 0, stream>>>(r, seg_ptr, shape_ptr, cursor.data_ptr<int32_t>(),
+                                                              reinterpret_cast<float4*>(sorted.data_ptr<float>()));
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    });
+  }
+  const knn_grid::Shape* shape_ptr = ng ? reinterpret_cast<const knn_grid::Shape*>(shapes.data_ptr<uint8_t>()) : nullptr;
+  const int32_t* start_ptr = ng ? cell_start.data_ptr<int32_t>() : nullptr;
+  const float4* sorted_ptr = ng ? reinterpret_cast<const float4*>(sorted.data_ptr<float>()) : nullptr;
+
+  dispatch_points(st, [&](auto tag) {
+    using scalar_t = decltype(tag);
+    {
+      const scalar_t* q = query.data_ptr<scalar_t>();
+      const scalar_t* r = ref.data_ptr<scalar_t>();
+      if (small_k) {
+        launch_small_k<scalar_t>(k, q, r, brute_tiles, (int64_t)brute.size(), grid_tiles, (int64_t)gridq.size(),
+                                 seg_ptr, shape_ptr, start_ptr, sorted_ptr, idx.data_ptr<int64_t>(),
+                                 dist.data_ptr<float>(), stream);
+        return;
+      }
+      auto keys = at::full({m, k}, kNoKey, idx.options());
+      if (!brute.empty()) {
+        select_large_k<scalar_t><<<brute.size(), 32 * kWarpsPerBlock, 0, stream>>>(
+            q, r, reinterpret_cast<const Tile*>(brute_tiles.data_ptr<int32_t>()), seg_ptr, shape_ptr, start_ptr,
+            sorted_ptr, false, k, keys.data_ptr<int64_t>());
+        C10_CUDA_KERNEL_LAUNCH_CHECK();
+      }
+      if (!gridq.empty()) {
+        select_large_k<scalar_t><<<gridq.size(), 32 * kWarpsPerBlock, 0, stream>>>(
+            q, r, reinterpret_cast<const Tile*>(grid_tiles.data_ptr<int32_t>()), seg_ptr, shape_ptr, start_ptr,
+            sorted_ptr, true, k, keys.data_ptr<int64_t>());
+        C10_CUDA_KERNEL_LAUNCH_CHECK();
+      }
+      keys = std::get<0>(keys.sort(/*dim=*/1));
+      const int64_t total = m * k;
+      decode_keys<<<(unsigned)std::min<int64_t>((total + 255) / 256, 65535), 256, 0, stream>>>(
+          keys.data_ptr<int64_t>(), total, idx.data_ptr<int64_t>(), dist.data_ptr<float>());
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    }
+  });
+  return {idx, dist};
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(msecnet, CUDA, m) { m.impl("knn", &knn_cuda); }
+
+}  // namespace msecnet

@@ -1,0 +1,257 @@
+"""msecnet::knn against its pure-PyTorch reference (exact equality, ties to the lowest index), on
+the brute-force and grid paths, on the CPU and (where present) CUDA."""
+import pytest
+import torch
+
+from msecnet.ops import knn, knn_dense, knn_reference
+
+CUDA_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
+
+
+def offsets_of(sizes, device):
+    return torch.tensor(sizes, dtype=torch.int64).cumsum(0).to(torch.int32).to(device)
+
+
+def assert_matches_reference(query, qoff, ref, roff, k):
+    idx, dist = knn(query, qoff, ref, roff, k)
+    want_idx, want_dist = knn_reference(query, qoff, ref, roff, k)
+    assert idx.dtype == torch.int64 and dist.dtype == want_dist.dtype
+    mismatch = (idx != want_idx).any(1).nonzero().reshape(-1)
+    assert mismatch.numel() == 0, f"rows {mismatch[:5].tolist()} differ: {idx[mismatch[:2]]} vs {want_idx[mismatch[:2]]}"
+    assert torch.equal(dist, want_dist)
+    return idx, dist
+
+
+def packed_cloud(sizes, device, dtype=torch.float32, scale=1.0):
+    return (torch.rand(sum(sizes), 3) * scale).to(device=device, dtype=dtype), offsets_of(sizes, device)
+
+
+# Segment sizes: empty, single point, shorter than most k, odd, the model's 700, and one past the
+# brute-force limit of both backends (grid path for small k).
+MIXED_SIZES = [0, 1, 5, 37, 700, 0, 2, 5003]
+
+
+@pytest.mark.parametrize("k", [1, 3, 9, 16, 64, 700, 1024])
+def test_self_query_matches_reference(device, seed, k):
+    points, off = packed_cloud(MIXED_SIZES, device)
+    idx, dist = assert_matches_reference(points, off, points, off, k)
+    rows = torch.arange(points.shape[0], device=device)
+    assert torch.equal(idx[:, 0], rows), "each point is its own first neighbour"
+    assert (dist[:, 0] == 0).all()
+    # A segment of 5 points: slots past 5 hold -1 / +inf.
+    seg = slice(1, 6)
+    if k > 5:
+        assert (idx[seg, 5:] == -1).all() and torch.isinf(dist[seg, 5:]).all()
+
+
+@pytest.mark.parametrize("k", [3, 16, 64, 700])
+def test_other_queries_match_reference(device, seed, k):
+    ref, roff = packed_cloud(MIXED_SIZES, device)
+    qsizes = [3, 0, 7, 1, 350, 4, 0, 999]  # some segments have queries but no refs, or the reverse
+    query, qoff = packed_cloud(qsizes, device, scale=1.2)
+    query -= 0.1  # some queries fall outside the refs' bounding box
+    assert_matches_reference(query, qoff, ref, roff, k)
+
+
+@pytest.mark.parametrize("k", [1, 9, 16, 100])
+def test_duplicates_break_ties_to_lowest_index(device, seed, k):
+    # Coordinates on a coarse lattice: many exact duplicates and equal distances.
+    points = (torch.rand(6000, 3) * 6).floor().to(device) / 6
+    off = offsets_of([700, 5300], device)
+    idx, dist = assert_matches_reference(points, off, points, off, k)
+    assert (dist[:, 1:] >= dist[:, :-1]).all()
+    same = dist[:, 1:] == dist[:, :-1]
+    assert (idx[:, 1:][same] > idx[:, :-1][same]).all()
+
+
+def degenerate_clouds(n):
+    base = torch.rand(n, 3)
+    plane = base.clone()
+    plane[:, 2] = 0.25
+    tilted = base.clone()
+    tilted[:, 2] = 0.3 * tilted[:, 0] - 0.2 * tilted[:, 1]
+    t = torch.rand(n, 1)
+    line = t * torch.tensor([[1.0, 2.0, -0.5]]) + 0.001 * torch.rand(n, 3)
+    outlier = base.clone()
+    outlier[n // 2] = torch.tensor([1e4, -1e4, 1e4])
+    clusters = torch.cat([base[: n // 2] * 0.01, base[n // 2:] * 0.01 + 50.0])
+    same = torch.zeros(n, 3) + 0.5
+    return {"plane": plane, "tilted_plane": tilted, "line": line, "outlier": outlier, "clusters": clusters,
+            "one_point": same}
+
+
+@pytest.mark.parametrize("case", ["plane", "tilted_plane", "line", "outlier", "clusters", "one_point"])
+@pytest.mark.parametrize("k", [16, 100])
+def test_degenerate_clouds_on_grid_path(device, seed, case, k):
+    n = 4500  # above both backends' brute-force limits
+    points = degenerate_clouds(n)[case].to(device)
+    off = offsets_of([n], device)
+    queries = points[torch.randperm(n, device=device)[:300]]
+    qoff = offsets_of([300], device)
+    assert_matches_reference(queries, qoff, points, off, k)
+
+
+def test_large_cloud_grid_path(device, seed):
+    n = 60000
+    points = torch.rand(n, 3, device=device)
+    points[:, 2] *= 0.2  # anisotropic box
+    off = offsets_of([n], device)
+    idx, dist = knn(points, off, points, off, 16)
+    assert torch.equal(idx[:, 0], torch.arange(n, device=device))
+    rows = torch.randperm(n, device=device)[:200]
+    want_idx, want_dist = knn_reference(points[rows], offsets_of([200], device), points, off, 16)
+    assert torch.equal(idx[rows], want_idx) and torch.equal(dist[rows], want_dist)
+    # Patch extraction: few queries, k = 700.
+    centres = points[rows[:50]]
+    assert_matches_reference(centres, offsets_of([50], device), points, off, 700)
+
+
+def test_fp64_cpu_matches_reference(seed):
+    points, off = packed_cloud([700, 4500, 3], "cpu", dtype=torch.float64)
+    for k in (16, 64):
+        _, dist = assert_matches_reference(points, off, points, off, k)
+        assert dist.dtype == torch.float64
+
+
+def test_empty_inputs(device):
+    empty = torch.zeros(0, 3, device=device)
+    no_segments = torch.zeros(0, dtype=torch.int32, device=device)
+    idx, dist = knn(empty, no_segments, empty, no_segments, 4)
+    assert idx.shape == (0, 4) and dist.shape == (0, 4)
+    # Queries whose segment has no refs.
+    query = torch.rand(5, 3, device=device)
+    idx, dist = knn(query, offsets_of([5], device), empty, offsets_of([0], device), 3)
+    assert (idx == -1).all() and torch.isinf(dist).all()
+    idx, _ = knn(empty, offsets_of([0], device), query, offsets_of([5], device), 3)
+    assert idx.shape == (0, 3)
+
+
+@pytest.mark.parametrize("k", [3, 16, 40])
+def test_dense_api(device, seed, k):
+    query = torch.rand(4, 175, 3, device=device)
+    ref = torch.rand(4, 350, 3, device=device)
+    idx, dist = knn_dense(query, ref, k)
+    assert idx.shape == (4, 175, k)
+    for b in range(4):
+        want_idx, want_dist = knn_reference(query[b], offsets_of([175], device), ref[b], offsets_of([350], device), k)
+        assert torch.equal(idx[b], want_idx) and torch.equal(dist[b], want_dist)
+    short_idx, short_dist = knn_dense(query, ref[:, :10], 16)
+    assert (short_idx[..., 10:] == -1).all() and torch.isinf(short_dist[..., 10:]).all()
+    assert (short_idx[..., :10] >= 0).all() and (short_idx < 10).all()
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+@pytest.mark.parametrize("dtype", CUDA_DTYPES)
+@pytest.mark.parametrize("k", [3, 9, 16, 64, 700])
+def test_cuda_equals_cpu(seed, dtype, k):
+    from msecnet.ops import has_cuda_kernels
+    if not has_cuda_kernels():
+        pytest.skip("this build of msecnet has no CUDA kernels")
+    sizes = [700] * 6 + [0, 1, 13, 9000]
+    points = torch.rand(sum(sizes), 3).to(dtype)
+    points[-9000:-8000] = points[-8000:-7000]  # duplicate points: ties
+    off = offsets_of(sizes, "cpu")
+    cpu_idx, cpu_dist = knn(points.float(), off, points.float(), off, k)
+    cuda_idx, cuda_dist = knn(points.cuda(), off.cuda(), points.cuda(), off.cuda(), k)
+    assert torch.equal(cuda_idx.cpu(), cpu_idx)
+    assert torch.equal(cuda_dist.cpu(), cpu_dist)
+    # Different queries, with the grid path for large k.
+    queries = torch.rand(sum(sizes), 3).to(dtype)
+    cpu_idx, _ = knn(queries.float(), off, points.float(), off, k)
+    cuda_idx, _ = knn(queries.cuda(), off.cuda(), points.cuda(), off.cuda(), k)
+    assert torch.equal(cuda_idx.cpu(), cpu_idx)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+def test_cuda_uses_current_stream_and_device(seed):
+    from msecnet.ops import has_cuda_kernels
+    if not has_cuda_kernels():
+        pytest.skip("this build of msecnet has no CUDA kernels")
+    points = torch.rand(20000, 3)
+    off = offsets_of([20000], "cpu")
+    want, _ = knn(points, off, points, off, 16)
+    stream = torch.cuda.Stream()
+    with torch.cuda.stream(stream):
+        got, _ = knn(points.cuda(), off.cuda(), points.cuda(), off.cuda(), 16)
+    stream.synchronize()
+    assert torch.equal(got.cpu(), want)
+    if torch.cuda.device_count() > 1:
+        got, _ = knn(points.to("cuda:1"), off.to("cuda:1"), points.to("cuda:1"), off.to("cuda:1"), 16)
+        assert got.device == torch.device("cuda:1") and torch.equal(got.cpu(), want)
+
+
+def test_opcheck(device):
+    points, off = packed_cloud([30, 0, 17], device)
+    query, qoff = packed_cloud([5, 2, 9], device)
+    for k in (4, 40):
+        torch.library.opcheck(torch.ops.msecnet.knn.default, (query, qoff, points, off, k))
+
+
+def test_torch_compile_fullgraph(device):
+    @torch.compile(fullgraph=True, backend="aot_eager")
+    def neighbour_mean(query, ref):
+        idx, _ = knn_dense(query, ref, 8)
+        return torch.gather(ref, 1, idx.reshape(idx.shape[0], -1, 1).expand(-1, -1, 3)).view(*idx.shape, 3).mean(2)
+
+    query = torch.rand(2, 20, 3, device=device)
+    ref = torch.rand(2, 50, 3, device=device)
+    idx, _ = knn_dense(query, ref, 8)
+    want = torch.stack([ref[b][idx[b]].mean(1) for b in range(2)])
+    torch.testing.assert_close(neighbour_mean(query, ref), want)
+
+
+def test_python_errors(device):
+    points = torch.rand(10, 3, device=device)
+    off = offsets_of([10], device)
+    bad = points.clone()
+    bad[3, 1] = float("nan")
+    with pytest.raises(ValueError, match="NaN or Inf.*rows: \\[3\\]"):
+        knn(bad, off, points, off, 3)
+    bad[3, 1] = float("inf")
+    with pytest.raises(ValueError, match="NaN or Inf"):
+        knn(points, off, bad, off, 3)
+    with pytest.raises(ValueError, match=r"shape \(n, 3\)"):
+        knn(points[:, :2], off, points, off, 3)
+    with pytest.raises(ValueError, match="k must be a positive integer"):
+        knn(points, off, points, off, 0)
+    with pytest.raises(TypeError, match="must be int32"):
+        knn(points, off.long(), points, off, 3)
+    with pytest.raises(ValueError, match="segments"):
+        knn(points, offsets_of([4, 6], device), points, off, 3)
+    with pytest.raises(TypeError, match="same dtype"):
+        knn(points.double(), off, points, off, 3)
+    with pytest.raises(ValueError, match="one device"):
+        knn(points, off, points.to("meta"), off.to("meta"), 3)
+    with pytest.raises(ValueError, match="must equal the number of rows"):
+        knn(points.cpu(), offsets_of([9], "cpu"), points.cpu(), offsets_of([10], "cpu"), 3)
+    with pytest.raises(ValueError, match="batch"):
+        knn_dense(torch.rand(2, 5, 3, device=device), torch.rand(3, 5, 3, device=device), 2)
+
+
+def test_kernel_errors(device):
+    """The C++ checks, reached when the op is called directly."""
+    op = torch.ops.msecnet.knn
+    points = torch.rand(10, 3, device=device)
+    off = offsets_of([10], device)
+    with pytest.raises(RuntimeError, match="k must be positive"):
+        op(points, off, points, off, 0)
+    with pytest.raises(RuntimeError, match="1-D int32"):
+        op(points, off.long(), points, off, 3)
+    with pytest.raises(RuntimeError, match="segments but ref_offsets has"):
+        op(points, offsets_of([4, 6], device), points, off, 3)
+    with pytest.raises(RuntimeError, match=r"shape \(n, 3\)"):
+        op(points[:, :2].contiguous(), off, points, off, 3)
+    with pytest.raises(RuntimeError, match="same dtype"):
+        op(points.double(), off, points, off, 3)
+    with pytest.raises(RuntimeError, match="must end at the number"):
+        op(points, offsets_of([9], device), points, off, 3)
+    with pytest.raises(RuntimeError, match="non-decreasing"):
+        op(points, offsets_of([5, 5], device), points, torch.tensor([7, 3], dtype=torch.int32, device=device), 3)
+    if device.type == "cpu":
+        with pytest.raises(RuntimeError, match="float32 or float64"):
+            op(points.half(), off, points.half(), off, 3)
+    else:
+        with pytest.raises(RuntimeError, match="float32, float16 or bfloat16"):
+            op(points.double(), off, points.double(), off, 3)
+        with pytest.raises(RuntimeError, match="is on"):
+            op(points, off, points.cpu(), off.cpu(), 3)
