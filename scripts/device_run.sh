@@ -10,9 +10,9 @@ export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD MSECNET_SHARED=$PWD/.carry/shared
 log() { echo "== $(date +%T) $*"; }
 
 step_build() {
-  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
-  python -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda)" | tee -a "$OUT/gpu.txt"
-  git rev-parse HEAD 2>/dev/null | tee -a "$OUT/gpu.txt"
+  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
+  python -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda)"
+  echo "commit ${MSECNET_COMMIT:-unknown}"
   if [ -f .carry/_C.so ] && [ "${REBUILD:-0}" != 1 ]; then
     cp .carry/_C.so msecnet/_C$(python -c "import sysconfig;print(sysconfig.get_config_var('EXT_SUFFIX'))")
     log "using carried build"; return
@@ -22,15 +22,21 @@ step_build() {
   python -c "import msecnet.ops as o; assert o.has_cuda_kernels(), 'no CUDA kernels in the build'"
 }
 step_tests() {
-  (cd tests && python -m pytest -q -rs -p no:cacheprovider "${TEST_FILES[@]}" 2>&1 | tee "$OUT/tests.log" | tail -30)
+  (cd tests && python -m pytest -q -rs -p no:cacheprovider "${TEST_FILES[@]}" 2>&1 | tail -40)
 }
 step_memcheck() {
-  (cd tests && compute-sanitizer --tool memcheck --error-exitcode 9 python -m pytest -q -x -p no:cacheprovider \
+  (cd tests && timeout 200 compute-sanitizer --tool memcheck --error-exitcode 9 python -m pytest -q -x -p no:cacheprovider \
      -k "cuda" test_ops_fps.py test_ops_knn.py test_ops_interpolate.py test_ops_aggregate.py 2>&1 \
-     | tee "$OUT/memcheck.log" | tail -15)
+     | tail -15)
 }
-step_bench-ops() { python benchmarks/bench_ops.py --device cuda --json "$OUT/bench_ops_cuda.json" 2>&1 | tee "$OUT/bench_ops.log"; }
+step_bench-ops() { python benchmarks/bench_ops.py --device cuda --json "$OUT/bench_ops_cuda.json"; }
+step_bench-train() {
+  python benchmarks/bench_train.py --backend native --iters 15 --json "$OUT/bench_train.json"
+  python benchmarks/bench_train.py --backend reference --d-fused 512 --precision fp32 --warmup 1 --iters 2 \
+    --json "$OUT/bench_train_reference.json"
+}
+step_bench-infer() { python benchmarks/bench_inference.py --device cuda --json "$OUT/bench_inference.json"; }
 
-TEST_FILES=(test_ops_fps.py test_ops_knn.py test_ops_interpolate.py test_ops_aggregate.py test_compat_pointops.py test_model.py)
-for s in "$@"; do log "step $s"; "step_$s"; done
+TEST_FILES=(${TEST_FILES:-test_ops_fps.py test_ops_knn.py test_ops_interpolate.py test_ops_aggregate.py test_compat_pointops.py test_model.py})
+for s in "$@"; do log "step $s"; "step_$s"; done 2>&1 | tee -a "$OUT/run.log"
 log done
