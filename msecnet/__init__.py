@@ -1,5 +1,6 @@
 """msecnet: MSECNet surface normals for point clouds, on hand-written CPU and CUDA kernels."""
 from . import ops
+from .inference import estimate_normals
 from .model import MSECNet, MSECNetConfig
 from .pretrained import load_pretrained
 

@@ -8,7 +8,7 @@ import sys
 COMMAND_MODULES = [
     "msecnet.inference.commands",  # predict (before evaluation, whose fallback predict it replaces)
     "msecnet.data.commands",  # data download-pcpnet | make-suite | fetch-meshes | sample
-    "msecnet.evaluation.commands",  # evaluate (and predict for pca/jet until inference adds its own)
+    "msecnet.evaluation.commands",  # evaluate
     "msecnet.surface.commands",  # orient, reconstruct, render
     "msecnet.training.commands",  # train, export-weights
 ]

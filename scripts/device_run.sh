@@ -37,6 +37,6 @@ step_bench-train() {
 }
 step_bench-infer() { python benchmarks/bench_inference.py --device cuda --json "$OUT/bench_inference.json"; }
 
-TEST_FILES=(${TEST_FILES:-test_ops_fps.py test_ops_knn.py test_ops_interpolate.py test_ops_aggregate.py test_compat_pointops.py test_model.py})
+TEST_FILES=(${TEST_FILES:-test_ops_fps.py test_ops_knn.py test_ops_interpolate.py test_ops_aggregate.py test_compat_pointops.py test_model.py test_inference.py})
 for s in "$@"; do log "step $s"; "step_$s"; done 2>&1 | tee -a "$OUT/run.log"
 log done

@@ -1,0 +1,230 @@
+"""Full-cloud inference speed (msecnet.estimate_normals) and the accuracy cost of each precision.
+
+    python benchmarks/bench_inference.py [--cloud FILE] [--device cuda] [--d-fused 256 512 1024]
+        [--precisions fp32 tf32 bf16 fp16] [--backends native reference] [--json results.json]
+
+Speed: one 100 000-point cloud (default the genuine PCPNet test cloud netsuke100k.xyz from
+../shared/data/pcpnet/, else a generated torus of --points points), end to end from a numpy array to a
+numpy array of unit normals, after warm-up, median of repeats; file reading and writing are timed
+separately. A second set of runs with device synchronisation between stages gives the breakdown
+(cover / patches / forward / merge). Each configuration runs on our kernels ("native") and on the
+pure-PyTorch reference ops in the same process, on the same card.
+
+Accuracy cost: angle RMSE (degrees, unoriented) of each precision's normals against fp32's, on the
+evaluation points of the analytic test shapes of the PCPNet-like suite (generated in code, 100 000
+points each; not PCPNet), with --weights (default: the best shipped model, else a seeded random one).
+"""
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+
+import numpy as np
+import torch
+
+from msecnet import io, ops
+from msecnet.inference import PRECISIONS, estimate_normals
+from msecnet.model import MSECNet
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SHARED_CANDIDATES = [os.environ.get("MSECNET_SHARED", ""), os.path.join(ROOT, "..", "shared"),
+                     os.path.join(ROOT, "shared"), "/work/shared"]
+DEFAULT_CLOUD = os.path.join("data", "pcpnet", "netsuke100k.xyz")
+STAGES = ("cover", "patches", "forward", "merge")
+
+
+def default_cloud():
+    for base in SHARED_CANDIDATES:
+        path = os.path.join(base, DEFAULT_CLOUD) if base else ""
+        if path and os.path.isfile(path):
+            return os.path.abspath(path)
+    return None
+
+
+def torus(n, seed=0, big=1.0, small=0.35):
+    rng = np.random.default_rng(seed)
+    u, v = rng.uniform(0, 2 * np.pi, (2, n))
+    r = big + small * np.cos(v)
+    return np.stack([r * np.cos(u), r * np.sin(u), small * np.sin(v)], 1).astype(np.float32)
+
+
+def file_io_seconds(path, points, repeats):
+    """Median seconds to read the cloud file and to write points + normals as binary PLY."""
+    reads, writes = [], []
+    normals = np.tile(np.array([[0.0, 0.0, 1.0]], np.float32), (len(points), 1))
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(repeats):
+            if path:
+                start = time.perf_counter()
+                io.read_point_cloud(path, use_cache=False)
+                reads.append(time.perf_counter() - start)
+            start = time.perf_counter()
+            io.write_point_cloud(os.path.join(tmp, f"out{r}.ply"), points, normals)
+            writes.append(time.perf_counter() - start)
+    return {"read_s": statistics.median(reads) if reads else None, "write_ply_s": statistics.median(writes)}
+
+
+def backend_works(name, device):
+    one = torch.tensor([1], dtype=torch.int32, device=device)
+    try:
+        with ops.use_backend(name):
+            ops.knn(torch.zeros(1, 3, device=device), one, torch.zeros(1, 3, device=device), one, 1)
+        return True
+    except (RuntimeError, NotImplementedError):
+        return False
+
+
+def sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def time_config(points, model, device, precision, batch_size, warmup, repeats):
+    """(median end-to-end seconds, median seconds per stage, normals of the last run)."""
+    run = dict(model=model, device=device, precision=precision, batch_size=batch_size, progress=False)
+    for _ in range(warmup):
+        estimate_normals(points, **run)
+    totals = []
+    for _ in range(repeats):
+        sync(device)
+        start = time.perf_counter()
+        normals = estimate_normals(points, **run)
+        sync(device)
+        totals.append(time.perf_counter() - start)
+    stages = {s: [] for s in STAGES}
+    for _ in range(repeats):
+        timings = {}
+        estimate_normals(points, timings=timings, **run)
+        for s in STAGES:
+            stages[s].append(timings.get(s, 0.0))
+    return statistics.median(totals), {s: statistics.median(v) for s, v in stages.items()}, normals
+
+
+def angle_rmse(a, b):
+    a = a / np.linalg.norm(a, axis=1, keepdims=True)
+    b = b / np.linalg.norm(b, axis=1, keepdims=True)
+    return float(np.sqrt(np.mean(np.degrees(np.arccos(np.clip(np.abs((a * b).sum(1)), 0, 1))) ** 2)))
+
+
+def suite_analytic_clouds():
+    """The PCPNet-like suite's analytic test clouds, generated exactly as the suite generates them."""
+    from msecnet.data import suite
+    for shape in suite.TEST_ANALYTIC:
+        name = shape + suite.size_tag(suite.N_POINTS)
+        points, _, pidx = suite.make_cloud(suite.analytic_source(shape), "", suite.N_POINTS, suite.N_EVAL,
+                                           suite.cloud_seed(name))
+        yield name, points, pidx
+
+
+def precision_costs(model, device, precisions, batch_size):
+    """{precision: mean over the suite's analytic test clouds of the angle RMSE against fp32}."""
+    per_cloud = {p: [] for p in precisions if p != "fp32"}
+    for name, points, pidx in suite_analytic_clouds():
+        reference = estimate_normals(points, model=model, device=device, precision="fp32", batch_size=batch_size)
+        for p in per_cloud:
+            normals = estimate_normals(points, model=model, device=device, precision=p, batch_size=batch_size)
+            per_cloud[p].append(angle_rmse(normals[pidx], reference[pidx]))
+        print(f"  accuracy: {name} done", file=sys.stderr)
+    return {p: float(np.mean(v)) for p, v in per_cloud.items()}
+
+
+def load_accuracy_model(weights, d_fused, device):
+    from msecnet.pretrained import available, load_pretrained, load_weights
+    if weights and os.path.isfile(weights):
+        return load_weights(weights, device=device), weights
+    if weights or available():
+        return load_pretrained(weights, device=device), weights or "best shipped"
+    torch.manual_seed(0)
+    return MSECNet(d_fused=d_fused).eval().to(device), f"random (seed 0, d_fused={d_fused}; no shipped weights)"
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--cloud", default=None, help="cloud file to time (default: netsuke100k.xyz, else a torus)")
+    parser.add_argument("--points", type=int, default=None,
+                        help="time a generated torus of this many points instead of the cloud file")
+    parser.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
+    parser.add_argument("--d-fused", type=int, nargs="+", default=[256, 512, 1024])
+    parser.add_argument("--precisions", nargs="+", choices=sorted(PRECISIONS), default=None,
+                        help="default: all four on CUDA, fp32 on the CPU")
+    parser.add_argument("--backends", nargs="+", choices=("native", "reference"), default=["native", "reference"])
+    parser.add_argument("--batch-size", type=int, default=128)
+    parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--reference-repeats", type=int, default=3, help="repeats on the (slow) reference ops")
+    parser.add_argument("--weights", default=None, help="model for the accuracy cost (file or shipped name)")
+    parser.add_argument("--accuracy-d-fused", type=int, default=1024, help="random model width when no weights ship")
+    parser.add_argument("--no-accuracy", action="store_true", help="skip the accuracy cost of the precisions")
+    parser.add_argument("--json", default=os.path.join(ROOT, "benchmarks", "results", "bench_inference.json"))
+    args = parser.parse_args(argv)
+
+    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    precisions = args.precisions or (sorted(PRECISIONS) if device.type == "cuda" else ["fp32"])
+    path = None if args.points else args.cloud or default_cloud()
+    if path:
+        points, _ = io.read_point_cloud(path, use_cache=False)
+        source = os.path.basename(path)
+    else:
+        n = args.points or 100_000
+        points, source = torus(n), "generated torus"
+    backends = [b for b in args.backends if backend_works(b, device)]
+    skipped = sorted(set(args.backends) - set(backends))
+    card = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
+    print(f"cloud: {source} ({len(points)} points); device: {card}; backends: {backends}"
+          + (f" (no kernels for {skipped} in this build)" if skipped else ""), file=sys.stderr)
+
+    results = {"cloud": source, "points": len(points), "device": card, "batch_size": args.batch_size,
+               "torch": torch.__version__, "skipped_backends": skipped,
+               "file_io": file_io_seconds(path, points, max(1, args.repeats)), "runs": []}
+    for d in args.d_fused:
+        torch.manual_seed(0)
+        model = MSECNet(d_fused=d).eval().to(device)  # speed does not depend on the weights
+        for precision in precisions:
+            for backend in backends:
+                repeats = args.repeats if backend == "native" else args.reference_repeats
+                with ops.use_backend(backend):
+                    total, stages, _ = time_config(points, model, device, precision, args.batch_size,
+                                                   min(args.warmup, repeats), repeats)
+                results["runs"].append({"d_fused": d, "precision": precision, "backend": backend,
+                                        "end_to_end_s": total, **{s + "_s": v for s, v in stages.items()}})
+                print(f"  d_fused={d} {precision} {backend}: {total * 1e3:.1f} ms", file=sys.stderr)
+    if not args.no_accuracy and len(precisions) > 1:
+        model, label = load_accuracy_model(args.weights, args.accuracy_d_fused, device)
+        with ops.use_backend(backends[0]):
+            results["accuracy"] = {"model": label, "data": "PCPNet-like suite, analytic test shapes (not PCPNet)",
+                                   "rmse_vs_fp32_deg": precision_costs(model, device, precisions, args.batch_size)}
+
+    print_table(results)
+    os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+    with open(args.json, "w") as f:
+        json.dump(results, f, indent=2)
+    print(f"results written to {args.json}", file=sys.stderr)
+
+
+def print_table(results):
+    reference = {(r["d_fused"], r["precision"]): r["end_to_end_s"]
+                 for r in results["runs"] if r["backend"] == "reference"}
+    print(f"\n{results['cloud']}, {results['points']} points, {results['device']}, batch {results['batch_size']}")
+    io_times = results["file_io"]
+    read = f"{io_times['read_s'] * 1e3:.1f} ms" if io_times["read_s"] is not None else "n/a (generated)"
+    print(f"file I/O (not in end to end): read {read}, write binary PLY {io_times['write_ply_s'] * 1e3:.1f} ms\n")
+    print("| d_fused | precision | backend | end to end ms | cover | patches | forward | merge | vs reference |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in results["runs"]:
+        ref = reference.get((r["d_fused"], r["precision"]))
+        ratio = f"{ref / r['end_to_end_s']:.1f}x" if ref and r["backend"] == "native" else ""
+        stages = " | ".join(f"{r[s + '_s'] * 1e3:.1f}" for s in STAGES)
+        print(f"| {r['d_fused']} | {r['precision']} | {r['backend']} | {r['end_to_end_s'] * 1e3:.1f} | {stages} "
+              f"| {ratio} |")
+    if "accuracy" in results:
+        acc = results["accuracy"]
+        print(f"\naccuracy cost, angle RMSE vs fp32 (deg), {acc['data']}, model {acc['model']}:")
+        for p, v in acc["rmse_vs_fp32_deg"].items():
+            print(f"  {p}: {v:.4f}")
+
+
+if __name__ == "__main__":
+    main()

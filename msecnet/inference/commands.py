@@ -1,0 +1,79 @@
+"""`msecnet predict`: normals for one point-cloud file, through the same `predict_normals` path as
+`msecnet evaluate`."""
+import os
+import sys
+import time
+
+from .. import io
+from ..evaluation import predict_normals
+from ..evaluation.commands import add_method_arguments, default_device, model_kwargs
+from .estimate import PRECISIONS
+from .merge import MERGES
+
+
+def _outputs(path):
+    """Every file writing `path` creates: an .xyz cloud puts its normals in a sibling .normals file."""
+    if os.path.splitext(path)[1].lower() == ".xyz":
+        return [path, os.path.splitext(path)[0] + ".normals"]
+    return [path]
+
+
+def _check_output(input_path, output, overwrite):
+    """Fail before the (long) estimate, not after it: bad extension, or a file that would be replaced."""
+    if os.path.splitext(output)[1].lower() not in io.CLOUD_EXTENSIONS:
+        raise ValueError(f"{output}: unknown output extension; use one of {', '.join(io.CLOUD_EXTENSIONS)}")
+    if overwrite:
+        return
+    inputs = {os.path.realpath(p) for p in _outputs(input_path)}
+    for path in _outputs(output):
+        if os.path.realpath(path) in inputs:
+            raise FileExistsError(f"{path} is the input (or its normals file); refusing to overwrite it. Choose "
+                                  "another -o OUTPUT, or pass --overwrite to replace it")
+        if os.path.exists(path):
+            raise FileExistsError(f"{path} already exists; choose another -o OUTPUT or pass --overwrite")
+
+
+def run_predict(args):
+    output = args.output or os.path.splitext(args.input)[0] + "_normals.ply"
+    _check_output(args.input, output, args.overwrite)
+    points, _ = io.read_point_cloud(args.input)
+    options = model_kwargs(args)
+    if args.method == "msecnet":
+        options.update(precision=args.precision, batch_size=args.batch_size, merge=args.merge, seed=args.seed)
+    start = time.perf_counter()
+    normals = predict_normals(points, args.method, args.k, default_device(args), **options)
+    if args.oriented:
+        from ..surface.orient import orient_normals
+        normals = orient_normals(points, normals)
+    seconds = time.perf_counter() - start
+    io.write_point_cloud(output, points, normals, overwrite=args.overwrite)
+    print(f"{len(points)} normals ({args.method}, {'oriented' if args.oriented else 'unoriented'}, "
+          f"{seconds:.2f} s) written to {output}", file=sys.stderr)
+    return 0
+
+
+def add_commands(subparsers):
+    p = subparsers.add_parser(
+        "predict", help="estimate the normals of one point-cloud file",
+        description="Reads a cloud (.ply, .xyz, .txt, .pts, .npy, .npz), estimates a unit normal for every point and "
+                    "writes the points with their normals to OUTPUT, in the format its extension names (.ply and "
+                    ".npy/.npz/.txt keep them together; .xyz writes them to a sibling .normals file). MSECNet "
+                    "normals are unoriented (a line, not a side) unless --oriented is given. Existing files, the "
+                    "input above all, are never replaced without --overwrite.",
+        epilog="example: msecnet predict scan.ply -o scan_normals.ply --device cuda --precision bf16")
+    p.add_argument("input", metavar="INPUT", help="the point cloud to read")
+    p.add_argument("-o", "--output", metavar="OUTPUT", default=None,
+                   help="where to write points + normals (default INPUT_normals.ply)")
+    add_method_arguments(p)
+    p.add_argument("--precision", choices=sorted(PRECISIONS), default="fp32",
+                   help="msecnet compute precision: fp32 (default), tf32, bf16 or fp16 (the last two on CUDA only)")
+    p.add_argument("--batch-size", type=int, default=128,
+                   help="patches per forward pass (default 128); lower it if the GPU runs out of memory")
+    p.add_argument("--merge", choices=sorted(MERGES), default="ema",
+                   help="how a point's predictions from overlapping patches combine: ema (the authors' sign-"
+                        "aligned moving average, default) or mean (the paper's sign-aligned mean)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the patch cover (default 0); same seed, same result")
+    p.add_argument("--oriented", action="store_true",
+                   help="make the normals' signs consistent and outward (minimum-spanning-tree propagation)")
+    p.add_argument("--overwrite", action="store_true", help="allow replacing OUTPUT, even when it is the input")
+    p.set_defaults(func=run_predict)

@@ -1,0 +1,149 @@
+"""The potential-based patch cover of full-cloud inference (MSECNET.md §5.1-5.2).
+
+Definition (`cover_reference`, one centre at a time):
+  every point gets a potential drawn from U(0, 1e-3) (the seeded tie-breaker); until every point lies
+  in a patch: c = argmin potential (ties to the lowest index); patch = the k-NN of c (centre first,
+  as `extract_patches` builds it); mark its k points covered; add (1 - d²/d²_max)² to the potential
+  of its nearest 70 % (d²_max over those).
+
+Potentials are int64 fixed point (1 = 2**32): integer addition is associative, so adding the
+increments of several patches in any order (or with atomics on the GPU) gives bit-identical
+potentials, which is what lets `patch_cover` batch centres and still equal the reference exactly.
+
+Why `patch_cover` (many centres per pass) picks the same centres. Sort the points by
+(potential, index) and take the first m as candidates; b = the first point after them. Every other
+non-candidate has a larger key than b, and keys only grow, so as long as the smallest candidate key
+(after the increments of the centres picked so far) is below b's key, that candidate is the
+reference's next argmin. The pass therefore replays the reference's steps on the m candidates alone:
+one batched kNN gives every candidate's patch, an m x m table holds what each candidate adds to the
+others, and the replay (a few hundred integer steps on the host) picks centres until the next one
+would not beat b. It stops early where the reference stops, at the first centre after which every
+point is covered. Two host syncs per pass; about 5-10 passes for 100 000 points.
+"""
+import torch
+
+from ..ops import knn
+from ..patches import PATCH_SIZE, _centre_first
+
+POTENTIAL_ONE = 1 << 32          # fixed-point scale of the potential
+TIE_BREAK_RANGE = 1e-3           # initial potentials ~ U(0, 1e-3)
+INNER_FRACTION_TENTHS = 7        # the nearest 70 % of a patch update their potential
+
+
+def inner_size(patch_size):
+    """How many of a patch's nearest points get a potential increment (490 for 700)."""
+    return max(1, patch_size * INNER_FRACTION_TENTHS // 10)
+
+
+def initial_potential(num_points, seed, device):
+    """The seeded tie-breaker, drawn on the CPU so a seed gives the same potentials on every device."""
+    gen = torch.Generator().manual_seed(int(seed))
+    u = torch.rand(num_points, generator=gen, dtype=torch.float64)
+    return (u * (TIE_BREAK_RANGE * POTENTIAL_ONE)).round().long().to(device)
+
+
+def neighbourhoods(points, centers, patch_size):
+    """k-NN rows of each centre (centre in column 0, as in `extract_patches`) and squared distances."""
+    offsets = torch.tensor([points.shape[0]], dtype=torch.int32, device=points.device)
+    center_offsets = torch.tensor([centers.shape[0]], dtype=torch.int32, device=points.device)
+    idx, dist2 = knn(points[centers], center_offsets, points, offsets, patch_size)
+    return _centre_first(idx, centers), dist2
+
+
+def potential_increments(dist2, inner):
+    """Fixed-point (1 - d²/d²_max)² for the inner columns of each patch; the centre gets exactly 1."""
+    d2 = dist2[:, :inner].double()
+    d2_max = d2[:, -1:].clamp_min(torch.finfo(torch.float64).tiny)  # all-duplicate patch: every weight 1
+    w = (1.0 - d2 / d2_max).clamp_min(0.0).square()
+    return (w * POTENTIAL_ONE).round().long()
+
+
+def _check(points, patch_size):
+    if not isinstance(points, torch.Tensor) or points.dim() != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must be a tensor of shape (n, 3), got {getattr(points, 'shape', type(points))}")
+    if not isinstance(patch_size, int) or patch_size < 1:
+        raise ValueError(f"patch_size must be a positive integer, got {patch_size!r}")
+    if points.shape[0] < patch_size:
+        raise ValueError(f"the cloud has {points.shape[0]} points but a patch needs {patch_size}")
+
+
+def cover_reference(points, patch_size=PATCH_SIZE, seed=0):
+    """The cover exactly as defined, one centre per step: int64 centre rows in selection order."""
+    _check(points, patch_size)
+    n, inner = points.shape[0], inner_size(patch_size)
+    potential = initial_potential(n, seed, points.device)
+    covered = torch.zeros(n, dtype=torch.bool, device=points.device)
+    centers = []
+    while not bool(covered.all()):
+        c = potential.argmin().view(1)  # first minimum: ties go to the lowest index
+        idx, dist2 = neighbourhoods(points, c, patch_size)
+        covered[idx[0]] = True
+        potential.index_add_(0, idx[0, :inner], potential_increments(dist2, inner)[0])
+        centers.append(c)
+    return torch.cat(centers)
+
+
+def patch_cover(points, patch_size=PATCH_SIZE, seed=0, max_candidates=512):
+    """The same cover as `cover_reference`, many centres per pass (see the module docstring).
+    Returns int64 centre rows in selection order, on the points' device."""
+    _check(points, patch_size)
+    n, inner = points.shape[0], inner_size(patch_size)
+    device = points.device
+    potential = initial_potential(n, seed, device)
+    covered = torch.zeros(n, dtype=torch.bool, device=device)
+    slot = torch.full((n,), -1, dtype=torch.int64, device=device)  # a row's place among the candidates
+    chosen = []
+    candidates = 128  # adapted to what the last pass accepted; any value gives the same cover
+    while True:
+        order = torch.sort(potential, stable=True).indices  # (potential, index) order
+        m = min(candidates, n)
+        cand = order[:m]
+        idx, dist2 = neighbourhoods(points, cand, patch_size)
+        increments = potential_increments(dist2, inner)
+        # increments[s, j]: what choosing candidate s adds to candidate j (a point is once per patch)
+        slot[cand] = torch.arange(m, device=device)
+        hit = slot[idx[:, :inner]]
+        mine = hit >= 0
+        among = torch.zeros(m, m, dtype=torch.int64, device=device)
+        among[torch.arange(m, device=device)[:, None].expand(-1, inner)[mine], hit[mine]] = increments[mine]
+        slot[cand] = -1
+        if m < n:  # the first non-candidate bounds what the replay can be sure of
+            bound = torch.stack([potential[order[m]], order[m]])
+        else:
+            bound = torch.full((2,), -1, dtype=torch.int64, device=device)
+        packed = torch.cat([among.reshape(-1), potential[cand], cand, bound]).cpu()  # the pass's first sync
+        table, cand_potential, cand_rows, bound = packed.split([m * m, m, m, 2])
+        picks = _simulate(cand_potential, cand_rows, bound, table.view(m, m))
+        picks = torch.tensor(picks, dtype=torch.int64, device=device)
+        # the reference stops as soon as every point is covered: cut the picks there
+        rank = torch.arange(picks.numel(), device=device)
+        first_cover = torch.full((n,), torch.iinfo(torch.int64).max, dtype=torch.int64, device=device)
+        first_cover.scatter_reduce_(0, idx[picks].reshape(-1), rank.repeat_interleave(patch_size), "amin")
+        last_needed = int(torch.where(covered, -1, first_cover).max())  # the pass's second sync
+        done = last_needed < picks.numel()
+        picks = picks[:last_needed + 1] if done else picks
+        covered[idx[picks].reshape(-1)] = True
+        potential.index_add_(0, idx[picks, :inner].reshape(-1), increments[picks].reshape(-1))
+        chosen.append(cand[picks])
+        if done:
+            return torch.cat(chosen)
+        candidates = min(max(2 * picks.numel(), 32), max_candidates)
+
+
+def _simulate(potential, rows, bound, among):
+    """Run the reference's steps on the candidates alone (CPU, int64): each step picks the candidate
+    with the smallest (potential, row) and adds its increments to the others; a pick is certain only
+    while it beats `bound` = (potential, row) of the first point that is not a candidate (every
+    non-candidate has a larger key, and keys only grow). Returns the picked candidate slots in order."""
+    potential, rows, among = potential.numpy().copy(), rows.numpy(), among.numpy()
+    bound_potential, bound_row = (int(v) for v in bound)
+    picks = []
+    while len(picks) < len(rows):  # bounds the loop when every point is a candidate (no bound)
+        low = potential.min()
+        tied = (potential == low).nonzero()[0]
+        j = int(tied[rows[tied].argmin()])
+        if bound_row >= 0 and (low, rows[j]) > (bound_potential, bound_row):
+            break
+        picks.append(j)
+        potential += among[j]
+    return picks

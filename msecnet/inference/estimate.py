@@ -1,0 +1,184 @@
+"""Full-cloud normal estimation with MSECNet (MSECNET.md §5): cover the cloud with 700-point patches,
+run the model on batches of patches, rotate the predictions back and merge them per point.
+
+Everything after loading runs on one device; memory is O(n) for the cloud plus O(batch_size) for the
+patches in flight, so clouds of tens of millions of points stream through in batches."""
+import contextlib
+import time
+
+import numpy as np
+import torch
+
+from ..patches import PATCH_SIZE, extract_patches
+from ..utils import progress as progress_bar
+from .cover import patch_cover
+from .merge import MERGES, NormalMerger
+
+PRECISIONS = {"fp32": None, "tf32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+_SHOW_BAR_FROM = 20  # batches; shorter runs finish before a bar is worth drawing
+
+
+def estimate_normals(points, model=None, device=None, precision="fp32", batch_size=128, merge="ema",
+                     seed=0, progress=None, oriented=False, viewpoint=None, patch_size=PATCH_SIZE,
+                     timings=None):
+    """Unit normals (n, 3) of a point cloud, in the caller's type: a numpy array in gives a numpy
+    array (float64 stays float64, else float32), a torch tensor gives a tensor of its dtype on its
+    device.
+
+    points: (n, 3) coordinates, n >= patch_size (700); duplicates are fine, NaN/Inf rows are refused.
+    model: an MSECNet; None loads the best shipped one (`msecnet.load_pretrained()`). It is moved to
+        `device` if needed and run in eval mode (its training flag is restored afterwards).
+    device: where the work runs; None = the model's device when a model is given, else the tensor's
+        device for a CUDA tensor, else CUDA when available, else the CPU.
+    precision: "fp32" (strict float32), "tf32" (TF32 matmuls on CUDA; same as fp32 on the CPU),
+        "bf16" or "fp16" (autocast, CUDA only). Cover and merge always run in float32.
+    batch_size: patches per forward pass (bounds GPU memory: ~1.5 GB at d_fused=1024 in fp32 for 128).
+    merge: "ema" (the authors' sign-aligned moving average, default) or "mean" (the paper's
+        sign-aligned mean).
+    seed: seeds the cover's tie-breaker; a seed, precision and device give identical results.
+    progress: None shows a bar for long runs on a terminal, True/False forces it on/off.
+    oriented: False returns normals up to sign (what MSECNet estimates); True also makes the signs
+        consistent and outward (`msecnet.surface.orient.orient_normals`, towards `viewpoint` if given).
+    patch_size: points per patch; the shipped models were trained on 700.
+    timings: optional dict that receives seconds per stage ("cover", "patches", "forward",
+        "merge"), with device synchronisation between stages (for benchmarks; slightly slower).
+    """
+    tensor, restore = _as_tensor(points)
+    _check_points(tensor, patch_size)
+    if precision not in PRECISIONS:
+        raise ValueError(f"unknown precision {precision!r}; choose one of {sorted(PRECISIONS)}")
+    if merge not in MERGES:
+        raise ValueError(f"unknown merge {merge!r}; choose one of {sorted(MERGES)}")
+    if not isinstance(batch_size, int) or batch_size < 1:
+        raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+    device = _resolve_device(device, model, tensor)
+    if PRECISIONS[precision] is not None and device.type != "cuda":
+        raise ValueError(f"precision {precision!r} needs a CUDA device; on the CPU use fp32")
+    if model is None:
+        from ..pretrained import load_pretrained
+        model = load_pretrained(device=device)
+    model = model.to(device)
+    stage = _StageTimer(timings, device)
+
+    # A global shift in float64 keeps float32 precise for far-from-origin scans (e.g. UTM
+    # coordinates); patches are translation invariant, so the result is unchanged.
+    xyz = tensor.to(device=device, dtype=torch.float64)
+    xyz = (xyz - (xyz.amin(0) + xyz.amax(0)) / 2).float()
+
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.inference_mode(), _tf32(False):  # patches, rotations and merge in strict fp32
+            with stage("cover"):
+                centers = patch_cover(xyz, patch_size=patch_size, seed=seed)
+            merger = NormalMerger(xyz.shape[0], device, merge)
+            batches = range(0, centers.shape[0], batch_size)
+            if progress is None:  # None lets the bar decide by whether stderr is a terminal
+                hide = True if len(batches) < _SHOW_BAR_FROM else None
+            else:
+                hide = not progress
+            for start in progress_bar(batches, desc="msecnet patches", unit="batch", disable=hide):
+                batch = centers[start:start + batch_size]
+                with stage("patches"):
+                    patches = extract_patches(xyz, batch, k=patch_size)
+                with stage("forward"):
+                    raw = _forward(model, patches.xyz, precision, device)
+                with stage("merge"):
+                    merger.update(patches.idx, patches.from_frame(raw.float()))
+            normals = merger.result()
+    finally:
+        model.train(was_training)
+    if oriented:
+        from ..surface.orient import orient_normals
+        normals = orient_normals(tensor, normals, viewpoint=viewpoint)
+    return restore(normals)
+
+
+def _as_tensor(points):
+    """(float tensor on the caller's device, function turning float32 normals into the caller's type)."""
+    if isinstance(points, torch.Tensor):
+        if points.is_complex() or points.dtype == torch.bool:
+            raise TypeError(f"points must hold real coordinates, got dtype {points.dtype}")
+        out_dtype = points.dtype if points.is_floating_point() else torch.float32
+        device = points.device
+        return points.detach(), lambda n: _unit(n.to(device=device, dtype=out_dtype))
+    array = np.asarray(points)
+    if not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
+        raise TypeError(f"points must be a numeric (n, 3) array or tensor, got dtype {array.dtype}")
+    out_dtype = torch.float64 if array.dtype == np.float64 else torch.float32
+    return (torch.from_numpy(np.ascontiguousarray(array, dtype=np.float64)),
+            lambda n: _unit(n.to(dtype=out_dtype)).cpu().numpy())
+
+
+def _unit(normals):
+    """Renormalised in the caller's dtype, so float64 callers get unit length to float64 precision."""
+    return torch.nn.functional.normalize(normals, dim=1)
+
+
+def _check_points(points, patch_size):
+    if points.dim() != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (n, 3), got {tuple(points.shape)}")
+    bad = (~torch.isfinite(points)).any(1).nonzero().reshape(-1)
+    if bad.numel():
+        shown = ", ".join(str(r) for r in bad[:10].tolist()) + (", ..." if bad.numel() > 10 else "")
+        raise ValueError(f"points has NaN or Inf coordinates in {bad.numel()} rows ({shown}); "
+                         "remove or repair those rows first")
+    if points.shape[0] < patch_size:
+        raise ValueError(f"the cloud has {points.shape[0]} points but MSECNet needs at least {patch_size} "
+                         f"(one patch); use a classical estimator for tiny clouds (msecnet predict "
+                         f"--method pca) or a denser sampling")
+
+
+def _resolve_device(device, model, points):
+    if device is not None:
+        device = torch.device(device)
+    elif model is not None:
+        device = next(model.parameters()).device
+    elif points.is_cuda:
+        device = points.device
+    else:
+        device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError("device 'cuda' was asked for but this torch has no usable CUDA device; use --device cpu")
+    return device
+
+
+@contextlib.contextmanager
+def _tf32(enabled):
+    """TF32 matmuls and convolutions on or off inside, the caller's global setting restored after."""
+    saved = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = enabled
+    try:
+        yield
+    finally:
+        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = saved
+
+
+def _forward(model, xyz, precision, device):
+    """The network alone runs in the chosen precision: fp32 strict, tf32, or bf16/fp16 autocast."""
+    dtype = PRECISIONS[precision]
+    with _tf32(precision == "tf32"), torch.autocast(device.type, dtype=dtype, enabled=dtype is not None):
+        return model(xyz)
+
+
+class _StageTimer:
+    """Accumulates seconds per stage into a dict, synchronising the device so each stage's work is
+    counted where it ran; does nothing without a dict."""
+
+    def __init__(self, timings, device):
+        self.timings, self.device = timings, device
+
+    @contextlib.contextmanager
+    def __call__(self, name):
+        if self.timings is None:
+            yield
+            return
+        self._sync()
+        start = time.perf_counter()
+        yield
+        self._sync()
+        self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - start
+
+    def _sync(self):
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)

@@ -1,0 +1,56 @@
+"""Merging the per-patch predictions of every point (MSECNET.md §5.4).
+
+Both merges fold a point's predictions in patch order (the cover's selection order), flipping each
+raw prediction n to s·n with s = +1 when it agrees with the running value (dot >= 0, so the first
+prediction keeps its sign) and -1 otherwise:
+  "ema"  (the authors' implementation, default): pred <- 0.9·pred + 0.1·s·n
+  "mean" (the paper's wording): pred <- pred + s·n, a sign-aligned sum, i.e. the mean once normalised.
+A point occurs at most once per patch, so the order is fully defined by the patch order. The fold
+runs in waves: wave r updates every point's r-th prediction of the batch at once (no point repeats
+within a wave), so the result equals the sequential definition exactly and is deterministic.
+"""
+import torch
+
+MERGES = {"ema": (0.9, 0.1), "mean": (1.0, 1.0)}  # (decay of the running value, weight of a new one)
+
+
+class NormalMerger:
+    """Running merge over batches of patches, fed in patch order; `result()` gives unit normals."""
+
+    def __init__(self, num_points, device, merge="ema"):
+        if merge not in MERGES:
+            raise ValueError(f"unknown merge {merge!r}; choose one of {sorted(MERGES)}")
+        self.decay, self.gain = MERGES[merge]
+        self.pred = torch.zeros(num_points, 3, dtype=torch.float32, device=device)
+        self.count = torch.zeros(num_points, dtype=torch.int32, device=device)
+
+    def update(self, idx, normals):
+        """Fold in patches idx (P, k) int64 rows with predictions normals (P, k, 3), in row order."""
+        rows = idx.reshape(-1)
+        vectors = normals.reshape(-1, 3).float()
+        by_point = torch.sort(rows, stable=True)  # groups a point's entries, keeping patch order
+        sorted_rows = by_point.values
+        pos = torch.arange(rows.numel(), device=rows.device)
+        starts = torch.ones_like(sorted_rows, dtype=torch.bool)
+        starts[1:] = sorted_rows[1:] != sorted_rows[:-1]
+        wave = pos - torch.cummax(torch.where(starts, pos, 0), 0).values  # rank of the entry within its point
+        by_wave = torch.sort(wave, stable=True)
+        entries = by_point.indices[by_wave.indices]
+        sizes = torch.bincount(by_wave.values).tolist()  # one sync per batch
+        begin = 0
+        for size in sizes:
+            e = entries[begin:begin + size]
+            begin += size
+            r, n = rows[e], vectors[e]
+            current = self.pred[r]
+            sign = torch.where((current * n).sum(1, keepdim=True) < 0, -1.0, 1.0)
+            self.pred[r] = self.decay * current + self.gain * sign * n
+        self.count.index_add_(0, rows, torch.ones_like(rows, dtype=torch.int32))
+
+    def result(self):
+        """Unit normals (n, 3) float32; every point must have received at least one prediction."""
+        missing = (self.count == 0).nonzero().reshape(-1)
+        if missing.numel():
+            raise RuntimeError(f"{missing.numel()} points received no prediction (first rows: "
+                               f"{missing[:10].tolist()}); the patch cover is incomplete")
+        return torch.nn.functional.normalize(self.pred, dim=1)

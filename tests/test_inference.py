@@ -1,0 +1,232 @@
+"""Full-cloud inference: the batched cover equals its sequential definition, the merge equals its
+sequential definition, and estimate_normals / `msecnet predict` behave (types, determinism, errors,
+files). Small clouds and patches keep it fast on the CPU; the pipeline does not depend on the sizes."""
+import copy
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from msecnet import io, ops
+from msecnet.cli import main as cli_main
+from msecnet.inference import NormalMerger, cover_reference, estimate_normals, patch_cover
+from msecnet.inference.cover import neighbourhoods
+from msecnet.model import MSECNet
+from msecnet.pretrained import load_weights, save_weights
+
+
+def _native_knn_works():
+    one = torch.tensor([1], dtype=torch.int32)
+    try:
+        ops.knn(torch.zeros(1, 3), one, torch.zeros(1, 3), one, 1)
+        return True
+    except (RuntimeError, NotImplementedError):
+        return False
+
+
+@pytest.fixture(scope="module", autouse=True)
+def backend():
+    """The compiled kernels when this build has them, else the pure-PyTorch references."""
+    with ops.use_backend("native" if _native_knn_works() else "reference"):
+        yield
+
+
+def sphere(n):
+    """Fibonacci sphere: a smooth closed surface with near-uniform sampling."""
+    i = torch.arange(n, dtype=torch.float64) + 0.5
+    polar = torch.acos(1 - 2 * i / n)
+    azimuth = math.pi * (1 + 5 ** 0.5) * i
+    return torch.stack([torch.cos(azimuth) * torch.sin(polar), torch.sin(azimuth) * torch.sin(polar),
+                        torch.cos(polar)], 1).float()
+
+
+def with_duplicates(points, seed):
+    """A scan-like cloud: some points repeated up to 4 times, and one point repeated 80 times."""
+    gen = torch.Generator().manual_seed(seed)
+    repeats = torch.randint(1, 5, (points.shape[0],), generator=gen)
+    repeats[7] = 80
+    return points.repeat_interleave(repeats, dim=0)
+
+
+def noisy_plane(n, seed):
+    gen = torch.Generator().manual_seed(seed)
+    xy = torch.rand(n, 2, generator=gen) * 4
+    return torch.cat([xy, 0.01 * torch.randn(n, 1, generator=gen)], 1)
+
+
+CLOUDS = {
+    "sphere": lambda seed: sphere(2500),
+    "plane_duplicates": lambda seed: with_duplicates(noisy_plane(900, seed), seed),
+    "cube_volume": lambda seed: torch.rand(2000, 3, generator=torch.Generator().manual_seed(seed)),
+}
+
+
+@pytest.mark.parametrize("shape", sorted(CLOUDS))
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_batched_cover_equals_sequential_definition(shape, seed, device):
+    points = CLOUDS[shape](seed).to(device)
+    patch_size = 48 if shape != "plane_duplicates" else 100  # > the 80 copies of one point
+    expected = cover_reference(points, patch_size=patch_size, seed=seed)
+    assert torch.equal(patch_cover(points, patch_size=patch_size, seed=seed), expected)
+    # the number of candidates per pass changes the work, never the cover
+    assert torch.equal(patch_cover(points, patch_size=patch_size, seed=seed, max_candidates=3), expected)
+
+
+def test_cover_with_more_duplicates_than_a_patch():
+    points = torch.cat([torch.zeros(60, 3), torch.rand(300, 3)])  # 60 copies > patch of 40
+    centers = patch_cover(points, patch_size=40, seed=3)
+    assert torch.equal(centers, cover_reference(points, patch_size=40, seed=3))
+    idx, _ = neighbourhoods(points, centers, 40)
+    assert torch.equal(idx[:, 0], centers)  # every patch starts at its own centre
+    assert torch.bincount(idx.reshape(-1), minlength=points.shape[0]).min() >= 1
+
+
+def test_cover_covers_every_point_about_two_and_a_half_times_on_a_smooth_surface():
+    points = sphere(10000)
+    centers = patch_cover(points, patch_size=70, seed=0)
+    idx, _ = neighbourhoods(points, centers, 70)
+    per_point = torch.bincount(idx.reshape(-1), minlength=points.shape[0])
+    assert per_point.min() >= 1
+    assert 2.5 <= per_point.float().mean().item() <= 2.85  # MSECNET.md §5: 2.5-2.8 predictions per point
+    assert 330 <= centers.numel() <= 420  # ~360-400 patches (same patch/cloud ratio as 700 in 100k)
+    assert torch.equal(patch_cover(points, patch_size=70, seed=0), centers)  # deterministic
+
+
+def _sequential_merge(num_points, idx, normals, decay, gain):
+    """The definition: patch by patch, point by point, pred <- decay*pred + gain*s*n."""
+    pred = torch.zeros(num_points, 3)
+    for p in range(idx.shape[0]):
+        for j in range(idx.shape[1]):
+            row, n = int(idx[p, j]), normals[p, j]
+            s = -1.0 if float(pred[row] @ n) < 0 else 1.0
+            pred[row] = decay * pred[row] + gain * s * n
+    return torch.nn.functional.normalize(pred, dim=1)
+
+
+@pytest.mark.parametrize("merge,decay,gain", [("ema", 0.9, 0.1), ("mean", 1.0, 1.0)])
+def test_merge_equals_sequential_definition(merge, decay, gain, seed):
+    num_points, k = 60, 12
+    random_patches = [torch.randperm(num_points)[:k] for _ in range(25)]
+    covering = list(torch.randperm(num_points).view(-1, k))  # guarantees every point a prediction
+    order = torch.randperm(len(random_patches) + len(covering)).tolist()
+    idx = torch.stack([(random_patches + covering)[i] for i in order])
+    normals = torch.randn(idx.shape[0], k, 3)
+    merger = NormalMerger(num_points, "cpu", merge)
+    for start in range(0, idx.shape[0], 7):  # batches fed in patch order equal one long sequence
+        merger.update(idx[start:start + 7], normals[start:start + 7])
+    expected = _sequential_merge(num_points, idx, normals, decay, gain)
+    torch.testing.assert_close(merger.result(), expected, rtol=0, atol=1e-6)
+
+
+def test_merge_refuses_points_without_prediction():
+    merger = NormalMerger(5, "cpu")
+    merger.update(torch.tensor([[0, 1, 2]]), torch.randn(1, 3, 3))
+    with pytest.raises(RuntimeError, match="2 points received no prediction"):
+        merger.result()
+
+
+# ------------------------------------------------------------------------------ estimate_normals
+PATCH = 32  # small patches keep the network cheap on the CPU
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return MSECNet(d_fused=256).eval()
+
+
+@pytest.fixture(scope="module")
+def cloud():
+    points = sphere(1500).numpy()
+    return np.concatenate([points, points[:100]])  # with duplicate points, as real scans have
+
+
+@pytest.fixture(scope="module")
+def numpy_normals(model, cloud):
+    return estimate_normals(cloud, model=model, device="cpu", patch_size=PATCH, seed=0)
+
+
+def test_numpy_in_numpy_out_unit_normals(numpy_normals, cloud):
+    assert isinstance(numpy_normals, np.ndarray) and numpy_normals.dtype == np.float32
+    assert numpy_normals.shape == cloud.shape
+    np.testing.assert_allclose(np.linalg.norm(numpy_normals, axis=1), 1.0, atol=1e-6)
+    assert np.isfinite(numpy_normals).all()
+
+
+def test_torch_in_torch_out_same_seed_same_normals(numpy_normals, model, cloud):
+    saved = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+    points = torch.from_numpy(cloud).double()
+    timings = {}
+    normals = estimate_normals(points, model=model, patch_size=PATCH, seed=0, precision="tf32", timings=timings)
+    assert isinstance(normals, torch.Tensor) and normals.dtype == torch.float64 and normals.device == points.device
+    torch.testing.assert_close(normals.norm(dim=1), torch.ones(len(points), dtype=torch.float64), rtol=0, atol=1e-12)
+    # same seed (tf32 is fp32 on the CPU) -> the same normals; the global TF32 switches are restored
+    np.testing.assert_allclose(normals.numpy(), numpy_normals, rtol=0, atol=1e-6)
+    assert (torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32) == saved
+    assert set(timings) == {"cover", "patches", "forward", "merge"}
+    assert model.training is False
+
+
+def test_same_seed_same_normals_on_each_device(model, cloud, device):
+    precision = "bf16" if device.type == "cuda" else "fp32"
+    run = dict(model=copy.deepcopy(model), device=device, patch_size=PATCH, precision=precision, seed=4)
+    first, second = estimate_normals(cloud, **run), estimate_normals(cloud, **run)
+    np.testing.assert_array_equal(first, second)
+    np.testing.assert_allclose(np.linalg.norm(first, axis=1), 1.0, atol=1e-6)
+
+
+def test_merge_mean_and_seed_change_the_result_but_not_the_contract(numpy_normals, model, cloud):
+    normals = estimate_normals(cloud, model=model, device="cpu", patch_size=PATCH, seed=1, merge="mean")
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-6)
+    assert not np.allclose(np.abs(normals), np.abs(numpy_normals), atol=1e-3)
+
+
+def test_bad_input_gets_clear_errors(model, cloud):
+    bad = cloud.copy()
+    bad[3, 0] = np.nan
+    bad[17, 2] = np.inf
+    with pytest.raises(ValueError, match=r"NaN or Inf coordinates in 2 rows \(3, 17\)"):
+        estimate_normals(bad, model=model, patch_size=PATCH)
+    with pytest.raises(ValueError, match="has 20 points but MSECNet needs at least 32"):
+        estimate_normals(cloud[:20], model=model, patch_size=PATCH)
+    with pytest.raises(ValueError, match=r"shape \(n, 3\)"):
+        estimate_normals(cloud[:, :2], model=model, patch_size=PATCH)
+    with pytest.raises(ValueError, match="unknown precision"):
+        estimate_normals(cloud, model=model, precision="fp8")
+    with pytest.raises(ValueError, match="needs a CUDA device"):
+        estimate_normals(cloud, model=model, device="cpu", precision="bf16", patch_size=PATCH)
+    with pytest.raises(ValueError, match="unknown merge"):
+        estimate_normals(cloud, model=model, merge="median")
+
+
+# ------------------------------------------------------------------------------ msecnet predict
+@pytest.fixture(scope="module")
+def weights_file(model, tmp_path_factory):
+    path = str(tmp_path_factory.mktemp("weights") / "tiny.pt")
+    save_weights(model, path, card={"note": "random test model"})
+    return path
+
+
+@pytest.mark.parametrize("ext", [".xyz", ".ply", ".npy"])
+def test_cli_predict_round_trip(ext, weights_file, tmp_path):
+    points = sphere(760).numpy()  # a few 700-point patches: the CLI uses the trained patch size
+    source, target = str(tmp_path / ("cloud" + ext)), str(tmp_path / ("out" + ext))
+    io.write_point_cloud(source, points)
+    assert cli_main(["predict", source, "-o", target, "--weights", weights_file, "--device", "cpu"]) == 0
+    read_points, normals = io.read_point_cloud(target)
+    np.testing.assert_allclose(read_points, points, atol=1e-6)
+    expected = estimate_normals(read_points, model=load_weights(weights_file), device="cpu")
+    np.testing.assert_allclose(normals, expected, atol=2e-6)
+
+
+def test_cli_predict_never_overwrites_the_input(weights_file, tmp_path, capsys):
+    source = str(tmp_path / "scan.ply")
+    io.write_point_cloud(source, sphere(760).numpy())
+    before = open(source, "rb").read()
+    assert cli_main(["predict", source, "-o", source, "--weights", weights_file, "--device", "cpu"]) == 2
+    assert "is the input" in capsys.readouterr().err and open(source, "rb").read() == before
+    other = str(tmp_path / "taken.npy")
+    np.save(other, np.zeros((3, 3)))
+    assert cli_main(["predict", source, "-o", other, "--weights", weights_file]) == 2
+    assert "already exists" in capsys.readouterr().err
