@@ -1,0 +1,79 @@
+"""`msecnet evaluate` (the field's protocol, Table 1 + pictures), and the method options that
+`msecnet predict` (msecnet.inference.commands) shares; both go through `predict_normals`."""
+import os
+
+from . import METHODS, evaluate
+
+
+def add_method_arguments(parser):
+    """--method / --k / --device / --weights, shared by evaluate and predict."""
+    parser.add_argument("--method", choices=METHODS, default="msecnet",
+                        help="msecnet (the network), pca or jet (classical, through our kNN)")
+    parser.add_argument("--k", type=int, default=None,
+                        help="neighbours for pca/jet (default 16; the literature uses 18/112/450)")
+    parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 ... (default: CUDA when available)")
+    parser.add_argument("--weights", default=None, help="msecnet weights: a file or a shipped model name (default: the best shipped one)")
+
+
+def model_kwargs(args):
+    if args.method != "msecnet":
+        if args.weights:
+            raise ValueError("--weights only applies to --method msecnet")
+        return {}
+    if args.k is not None:
+        raise ValueError("--k only applies to --method pca|jet")
+    if not args.weights:
+        return {}
+    from ..pretrained import load_pretrained, load_weights
+    if os.path.isfile(args.weights):
+        return {"model": load_weights(args.weights)}
+    return {"model": load_pretrained(args.weights)}
+
+
+def default_device(args):
+    if args.device:
+        return args.device
+    import torch
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def run_evaluate(args):
+    from . import report
+    if not os.path.isdir(args.data_dir):
+        raise FileNotFoundError(f"{args.data_dir}: no such data folder")
+    k = args.k
+    if args.method in ("pca", "jet") and k is None:
+        from ..baselines import DEFAULT_K
+        k = DEFAULT_K[args.method]
+    results, per_point = evaluate(args.data_dir, args.list, args.method, k, default_device(args),
+                                  **model_kwargs(args))
+    if not results["shapes"]:
+        raise RuntimeError(f"none of the listed clouds in {args.data_dir} has ground-truth normals to score")
+    print(report.table_markdown([results], seconds=True))
+    print(report.pgp_markdown(results))
+    skipped = sum(len(e["skipped"]) for e in results["lists"].values())
+    if skipped:
+        print(f"({skipped} listed clouds skipped: no ground truth or missing files; see the report)")
+    if args.json:
+        report.write_json(args.json, results)
+        report.write_errors(os.path.splitext(args.json)[0] + "_errors.npz", per_point)
+    if args.out:
+        report.write_report(args.out, results, per_point, figures=not args.no_figures)
+        print(f"report, per-point errors{'' if args.no_figures else ', PGP curves and renders'} in {args.out}")
+    return 0
+
+
+def add_commands(subparsers):
+    e = subparsers.add_parser(
+        "evaluate", help="score normals with the field's protocol (angle RMSE, PGP) and draw the figures",
+        description="Scores every listed cloud that has ground truth: per-shape angle RMSE on the evaluation "
+                    "indices, the mean per list, the average of the six test lists, PGP(5..30). Works on the "
+                    "real PCPNet layout, the PCPNet-like suite and a folder of clouds with normals.")
+    e.add_argument("data_dir", help="folder of clouds (PCPNet layout, lists in list/ or beside the clouds)")
+    e.add_argument("--list", nargs="+", default=None,
+                   help="list names or files (default: the six test lists that exist, else every cloud)")
+    add_method_arguments(e)
+    e.add_argument("--json", default=None, help="write the results as JSON (per-point errors beside it)")
+    e.add_argument("--out", default=None, help="folder for report.md, results.json, errors.npz and PNG figures")
+    e.add_argument("--no-figures", action="store_true", help="skip the PGP curves and error renders")
+    e.set_defaults(func=run_evaluate)

@@ -1,0 +1,44 @@
+"""The metrics every normal-estimation paper reports (MSECNet.md section 6): unoriented angle errors,
+per-shape angle RMSE, PGP(alpha) = share of points with an error below alpha degrees."""
+import numpy as np
+
+PGP_THRESHOLDS = (5, 10, 15, 20, 25, 30)
+
+
+def _unit(v, name):
+    v = np.asarray(v, dtype=np.float64)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (n, 3), got {v.shape}")
+    if not np.isfinite(v).all():
+        raise ValueError(f"{name} holds NaN or Inf values; the estimator failed on some points")
+    length = np.sqrt((v * v).sum(1))
+    if (length == 0).any():
+        raise ValueError(f"{name} holds {int((length == 0).sum())} zero-length vectors; cannot score them")
+    return v / length[:, None]
+
+
+def angle_errors(pred, gt):
+    """Degrees between predicted and true normals, unoriented: arccos(clip(|n . n_hat|, 0, 1))."""
+    pred, gt = _unit(pred, "predicted normals"), _unit(gt, "ground-truth normals")
+    if pred.shape != gt.shape:
+        raise ValueError(f"predicted normals {pred.shape} and ground truth {gt.shape} differ in shape")
+    return np.degrees(np.arccos(np.clip(np.abs((pred * gt).sum(1)), 0.0, 1.0)))
+
+
+def rmse(errors):
+    """Angle RMSE of one shape: sqrt(mean(theta^2))."""
+    errors = np.asarray(errors, dtype=np.float64)
+    return float(np.sqrt(np.mean(errors * errors)))
+
+
+def pgp(errors, thresholds=PGP_THRESHOLDS):
+    """{alpha: share of points with error < alpha}."""
+    errors = np.asarray(errors, dtype=np.float64)
+    return {int(a) if float(a).is_integer() else float(a): float(np.mean(errors < a)) for a in thresholds}
+
+
+def pgp_curve(errors, max_angle=90.0, steps=181):
+    """(angles, share below each angle) for plotting the PGP curve."""
+    angles = np.linspace(0.0, max_angle, steps)
+    errors = np.sort(np.asarray(errors, dtype=np.float64))
+    return angles, np.searchsorted(errors, angles, side="left") / max(len(errors), 1)

@@ -1,0 +1,483 @@
+"""Point-cloud I/O: the PCPNet file layout (.xyz, .normals, .curv, .pidx, list files) with a float32
+.npy cache, and general clouds (PLY ascii/binary with or without normals, .xyz/.txt/.pts, .npy/.npz).
+
+Every reader raises `CloudFormatError` naming the file and the line or field that is wrong. Every
+writer writes atomically (a temporary file renamed into place) and refuses to replace an existing
+file unless `overwrite=True`, so an interrupted run never leaves a half-written file and an input is
+never clobbered by accident.
+"""
+import os
+import tempfile
+
+import numpy as np
+
+TEXT_EXTENSIONS = (".xyz", ".txt", ".pts")
+CLOUD_EXTENSIONS = TEXT_EXTENSIONS + (".ply", ".npy", ".npz")
+
+
+class CloudFormatError(ValueError):
+    """A point-cloud or mesh file that cannot be read; the message names the file and the place."""
+
+
+# ----------------------------------------------------------------------------------------- writing
+def atomic_write(path, write_fn, overwrite=False, mode="wb"):
+    """Call write_fn(file) on a temporary file next to `path`, then rename it into place."""
+    path = os.fspath(path)
+    if os.path.exists(path) and not overwrite:
+        raise FileExistsError(f"{path} already exists; refusing to overwrite it (pass overwrite=True "
+                              "or choose another output path)")
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, mode) as f:
+            write_fn(f)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def format_rows(array, fmt):
+    """Text of a 2-D array, one row per line, every value with `fmt` (e.g. "%.6f"). Plain `%`
+    formatting is deterministic across platforms, which keeps generated files bit-identical."""
+    array = np.asarray(array)
+    if array.ndim == 1:
+        array = array[:, None]
+    if array.shape[0] == 0:
+        return ""
+    line = " ".join([fmt] * array.shape[1]) + "\n"
+    return (line * array.shape[0]) % tuple(array.ravel().tolist())
+
+
+def write_text_array(path, array, fmt="%.6f", overwrite=False, newline="\n"):
+    text = format_rows(array, fmt)
+    if newline != "\n":
+        text = text.replace("\n", newline)
+    atomic_write(path, lambda f: f.write(text.encode("ascii")), overwrite=overwrite)
+
+
+# ----------------------------------------------------------------------------------------- reading
+def _first_bad_line(path, ncols):
+    """Locate the first line that is not `ncols` numbers (slow path, only after a failed parse)."""
+    first = None
+    with open(path, "r", errors="replace") as f:
+        for lineno, line in enumerate(f, 1):
+            fields = line.split()
+            if not fields or fields[0].startswith("#"):
+                continue
+            first = first or len(fields)
+            if ncols is not None and len(fields) < ncols:
+                return lineno, f"expected {ncols} numbers, found {len(fields)}: {line.strip()[:60]!r}"
+            if ncols is None and len(fields) != first:
+                return lineno, f"expected {first} numbers like the first row, found {len(fields)}"
+            for pos, field in enumerate(fields[:ncols] if ncols else fields, 1):
+                try:
+                    float(field)
+                except ValueError:
+                    return lineno, f"field {pos} is not a number: {field!r}"
+    return None, "inconsistent number of columns"
+
+
+def read_text_array(path, ncols=None, dtype=np.float64):
+    """Whitespace-separated numbers, one row per line ('#' comments and blank lines ignored). With
+    `ncols`, the first `ncols` columns of every row are returned and fewer is an error."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no such file")
+    try:
+        data = np.loadtxt(path, dtype=np.float64, comments="#", ndmin=2)
+    except ValueError:
+        lineno, why = _first_bad_line(path, ncols)
+        where = f"line {lineno}" if lineno else "somewhere"
+        raise CloudFormatError(f"{path}, {where}: {why}") from None
+    if data.size == 0:
+        raise CloudFormatError(f"{path}: the file holds no data rows")
+    if ncols is not None:
+        if data.shape[1] < ncols:
+            lineno, why = _first_bad_line(path, ncols)
+            raise CloudFormatError(f"{path}, line {lineno or 1}: {why}")
+        data = data[:, :ncols]
+    if not np.isfinite(data).all():
+        row = int(np.nonzero(~np.isfinite(data).all(1))[0][0])
+        raise CloudFormatError(f"{path}: data row {row + 1} holds NaN or Inf; repair or remove it")
+    return data.astype(dtype, copy=False)
+
+
+def read_index_file(path, num_points=None):
+    """A .pidx: 0-based integer indices, one per line; checked to be in range and distinct."""
+    path = os.fspath(path)
+    values = read_text_array(path, ncols=1)[:, 0]
+    idx = values.astype(np.int64)
+    if not np.array_equal(idx, values):
+        row = int(np.nonzero(idx != values)[0][0])
+        raise CloudFormatError(f"{path}, data row {row + 1}: {values[row]!r} is not an integer index")
+    if idx.min() < 0 or (num_points is not None and idx.max() >= num_points):
+        raise CloudFormatError(f"{path}: indices span [{idx.min()}, {idx.max()}] but the cloud has "
+                               f"{num_points} points (0-based indices expected)")
+    if np.unique(idx).size != idx.size:
+        raise CloudFormatError(f"{path}: holds repeated indices; evaluation indices must be distinct")
+    return idx
+
+
+def read_list(path):
+    """A PCPNet list file: one cloud name per line; CRLF endings and blank lines are tolerated."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no such list file")
+    with open(path, "r", newline="") as f:
+        names = [line.strip() for line in f.read().splitlines()]
+    names = [n for n in names if n]
+    if not names:
+        raise CloudFormatError(f"{path}: the list names no clouds")
+    return names
+
+
+def write_list(path, names, overwrite=False):
+    """Write a list file with CRLF endings, as the official PCPNet lists have."""
+    text = "".join(f"{n}\r\n" for n in names)
+    atomic_write(path, lambda f: f.write(text.encode("ascii")), overwrite=overwrite)
+
+
+# ------------------------------------------------------------------------------------ PCPNet layout
+PCPNET_FIELDS = {"points": (".xyz", 3), "normals": (".normals", 3), "curv": (".curv", 2)}
+
+
+def _cache_path(path):
+    return path + ".npy"
+
+
+def _cached_text_array(path, ncols, use_cache):
+    """PCPNet's convention: a text file `F` is cached as float32 `F.npy` next to it. A cache older
+    than its text file is rebuilt; a read-only folder just means no cache."""
+    cache = _cache_path(path)
+    if use_cache and os.path.isfile(cache) and os.path.getmtime(cache) >= os.path.getmtime(path):
+        try:
+            data = np.load(cache, allow_pickle=False)
+            if data.ndim == 2 and data.shape[1] == ncols and data.dtype == np.float32:
+                return data
+        except (OSError, ValueError):
+            pass
+    data = read_text_array(path, ncols=ncols, dtype=np.float32)
+    if use_cache:
+        try:
+            atomic_write(cache, lambda f: np.save(f, data), overwrite=True)
+        except OSError:
+            pass
+    return data
+
+
+class PCPNetShape:
+    """One cloud in the PCPNet layout: points (n, 3) float32 and, where the files exist, normals
+    (n, 3), curvatures (n, 2) and evaluation indices pidx (int64)."""
+
+    def __init__(self, name, points, normals=None, curv=None, pidx=None):
+        self.name, self.points, self.normals, self.curv, self.pidx = name, points, normals, curv, pidx
+
+    def __repr__(self):
+        have = [f for f in ("normals", "curv", "pidx") if getattr(self, f) is not None]
+        return f"PCPNetShape({self.name!r}, {len(self.points)} points, with {', '.join(have) or 'nothing else'})"
+
+
+def pcpnet_file(folder, name, field):
+    ext = ".pidx" if field == "pidx" else PCPNET_FIELDS[field][0]
+    return os.path.join(folder, name + ext)
+
+
+def read_pcpnet_shape(folder, name, use_cache=True, fields=("normals", "curv", "pidx")):
+    """Read `name`.xyz and whichever of .normals/.curv/.pidx exist (among `fields`) from `folder`."""
+    xyz = pcpnet_file(folder, name, "points")
+    if not os.path.isfile(xyz):
+        raise FileNotFoundError(f"{xyz}: no such file (cloud {name!r} in {folder})")
+    points = _cached_text_array(xyz, 3, use_cache)
+    extra = {}
+    for field in fields:
+        path = pcpnet_file(folder, name, field)
+        if not os.path.isfile(path):
+            extra[field] = None
+        elif field == "pidx":
+            extra[field] = read_index_file(path, num_points=len(points))
+        else:
+            extra[field] = _cached_text_array(path, PCPNET_FIELDS[field][1], use_cache)
+            if len(extra[field]) != len(points):
+                raise CloudFormatError(f"{path}: has {len(extra[field])} rows but {xyz} has {len(points)} points")
+    return PCPNetShape(name, points, **extra)
+
+
+def write_pcpnet_shape(folder, name, points, normals=None, curv=None, pidx=None, overwrite=False):
+    """Write the PCPNet files of one cloud (%.6f text as in the release); returns the paths written."""
+    written = []
+    for field, value, fmt in (("points", points, "%.6f"), ("normals", normals, "%.6f"),
+                              ("curv", curv, "%.6f"), ("pidx", pidx, "%d")):
+        if value is None:
+            continue
+        path = pcpnet_file(folder, name, field)
+        write_text_array(path, value, fmt=fmt, overwrite=overwrite)
+        written.append(path)
+    return written
+
+
+# --------------------------------------------------------------------------------------------- PLY
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+
+
+def _read_ply_header(f, path):
+    first = f.readline()
+    if first.strip() != b"ply":
+        raise CloudFormatError(f"{path}, line 1: not a PLY file (expected 'ply', found {first[:20]!r})")
+    fmt, elements, lineno = None, [], 1
+    while True:
+        raw = f.readline()
+        lineno += 1
+        if not raw:
+            raise CloudFormatError(f"{path}: the PLY header has no 'end_header' line")
+        words = raw.decode("ascii", errors="replace").split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        if words[0] == "end_header":
+            break
+        if words[0] == "format":
+            if len(words) < 2 or words[1] not in ("ascii", "binary_little_endian", "binary_big_endian"):
+                raise CloudFormatError(f"{path}, header line {lineno}: unknown PLY format {' '.join(words[1:])!r}")
+            fmt = words[1]
+        elif words[0] == "element":
+            if len(words) != 3 or not words[2].isdigit():
+                raise CloudFormatError(f"{path}, header line {lineno}: bad element line {raw.strip()!r}")
+            elements.append({"name": words[1], "count": int(words[2]), "props": []})
+        elif words[0] == "property":
+            if not elements:
+                raise CloudFormatError(f"{path}, header line {lineno}: property before any element")
+            if words[1] == "list" and len(words) == 5 and words[2] in _PLY_TYPES and words[3] in _PLY_TYPES:
+                elements[-1]["props"].append((words[4], "list", words[2], words[3]))
+            elif len(words) == 3 and words[1] in _PLY_TYPES:
+                elements[-1]["props"].append((words[2], _PLY_TYPES[words[1]]))
+            else:
+                raise CloudFormatError(f"{path}, header line {lineno}: bad property line {raw.strip()!r}")
+        else:
+            raise CloudFormatError(f"{path}, header line {lineno}: unexpected {words[0]!r}")
+    if fmt is None:
+        raise CloudFormatError(f"{path}: the PLY header has no 'format' line")
+    return fmt, elements
+
+
+def _read_ply_binary_element(f, el, endian, path):
+    props = el["props"]
+    if all(p[1] != "list" for p in props):
+        dtype = np.dtype([(p[0], endian + p[1]) for p in props])
+        buf = f.read(dtype.itemsize * el["count"])
+        if len(buf) < dtype.itemsize * el["count"]:
+            raise CloudFormatError(f"{path}: the file ends inside element {el['name']!r} "
+                                   f"(expected {el['count']} records)")
+        return np.frombuffer(buf, dtype=dtype)
+    if len(props) == 1:
+        # The usual face element (one list of indices): try the all-triangles layout in one read.
+        name, _, count_t, item_t = props[0]
+        ct, it = np.dtype(endian + _PLY_TYPES[count_t]), np.dtype(endian + _PLY_TYPES[item_t])
+        start = f.tell()
+        tri = np.dtype([("n", ct), ("v", it, (3,))])
+        buf = f.read(tri.itemsize * el["count"])
+        if len(buf) == tri.itemsize * el["count"]:
+            rec = np.frombuffer(buf, dtype=tri)
+            if (rec["n"] == 3).all():
+                return {name: rec["v"].astype(np.int64)}
+        f.seek(start)
+    out = {p[0]: [] for p in props}
+    for i in range(el["count"]):
+        for p in props:
+            if p[1] == "list":
+                ct, it = np.dtype(endian + _PLY_TYPES[p[2]]), np.dtype(endian + _PLY_TYPES[p[3]])
+                head = f.read(ct.itemsize)
+                if len(head) < ct.itemsize:
+                    raise CloudFormatError(f"{path}: the file ends in record {i} of element {el['name']!r}")
+                n = int(np.frombuffer(head, ct)[0])
+                out[p[0]].append(np.frombuffer(f.read(it.itemsize * n), it).astype(np.int64))
+            else:
+                t = np.dtype(endian + p[1])
+                out[p[0]].append(np.frombuffer(f.read(t.itemsize), t)[0])
+    return out
+
+
+def _read_ply_ascii_element(lines, start, el, path, header_lines):
+    props, count = el["props"], el["count"]
+    if start + count > len(lines):
+        raise CloudFormatError(f"{path}: element {el['name']!r} needs {count} lines but the file ends "
+                               f"after {len(lines) - start}")
+    rows = lines[start:start + count]
+    if all(p[1] != "list" for p in props):
+        try:
+            values = np.array(" ".join(rows).split(), dtype=np.float64)
+        except ValueError:
+            values = None
+        if values is None or values.size != count * len(props):
+            for i, row in enumerate(rows):
+                fields = row.split()
+                bad = len(fields) != len(props)
+                if not bad:
+                    try:
+                        [float(x) for x in fields]
+                    except ValueError:
+                        bad = True
+                if bad:
+                    raise CloudFormatError(f"{path}, line {header_lines + start + i + 1}: expected "
+                                           f"{len(props)} numbers for element {el['name']!r}, got {row.strip()[:60]!r}")
+        values = values.reshape(count, len(props))
+        return {p[0]: values[:, j] for j, p in enumerate(props)}
+    out = {p[0]: [] for p in props}
+    for i, row in enumerate(rows):
+        fields, pos = row.split(), 0
+        try:
+            for p in props:
+                if p[1] == "list":
+                    n = int(fields[pos])
+                    out[p[0]].append(np.array(fields[pos + 1:pos + 1 + n], dtype=np.int64))
+                    pos += 1 + n
+                else:
+                    out[p[0]].append(float(fields[pos]))
+                    pos += 1
+        except (ValueError, IndexError):
+            raise CloudFormatError(f"{path}, line {header_lines + start + i + 1}: malformed "
+                                   f"{el['name']!r} record {row.strip()[:60]!r}") from None
+    return out
+
+
+def read_ply(path):
+    """Parse a PLY file into {element name: {property name: array or list of arrays}}."""
+    path = os.fspath(path)
+    with open(path, "rb") as f:
+        fmt, elements = _read_ply_header(f, path)
+        data = {}
+        if fmt == "ascii":
+            header_end = f.tell()
+            f.seek(0)
+            header_lines = f.read(header_end).count(b"\n")
+            body = f.read().decode("ascii", errors="replace")
+            lines = [ln for ln in body.splitlines() if ln.strip() and not ln.startswith("comment")]
+            start = 0
+            for el in elements:
+                data[el["name"]] = _read_ply_ascii_element(lines, start, el, path, header_lines)
+                start += el["count"]
+        else:
+            endian = "<" if fmt == "binary_little_endian" else ">"
+            for el in elements:
+                data[el["name"]] = _read_ply_binary_element(f, el, endian, path)
+    return data
+
+
+def _ply_vertex_arrays(path, data):
+    if "vertex" not in data:
+        raise CloudFormatError(f"{path}: the PLY file has no 'vertex' element")
+    v = data["vertex"]
+    names = v.dtype.names if isinstance(v, np.ndarray) else tuple(v)
+    missing = [c for c in "xyz" if c not in names]
+    if missing:
+        raise CloudFormatError(f"{path}: the vertex element lacks propert{'ies' if len(missing) > 1 else 'y'} "
+                               f"{', '.join(missing)} (has {', '.join(names)})")
+    points = np.stack([np.asarray(v[c], dtype=np.float64) for c in "xyz"], 1)
+    normals = None
+    if all(c in names for c in ("nx", "ny", "nz")):
+        normals = np.stack([np.asarray(v[c], dtype=np.float64) for c in ("nx", "ny", "nz")], 1)
+    return points, normals
+
+
+def write_ply(path, points, normals=None, binary=True, overwrite=False):
+    """PLY with float32 x y z [nx ny nz]; binary little endian unless `binary=False`."""
+    points = np.asarray(points, dtype=np.float32)
+    cols = [points] if normals is None else [points, np.asarray(normals, dtype=np.float32)]
+    table = np.ascontiguousarray(np.concatenate(cols, 1))
+    props = ["x", "y", "z"] + ([] if normals is None else ["nx", "ny", "nz"])
+    header = ("ply\nformat {} 1.0\ncomment written by msecnet\nelement vertex {}\n".format(
+        "binary_little_endian" if binary else "ascii", len(table))
+        + "".join(f"property float {p}\n" for p in props) + "end_header\n")
+
+    def write(f):
+        f.write(header.encode("ascii"))
+        if binary:
+            f.write(table.astype("<f4").tobytes())
+        else:
+            f.write(format_rows(table, "%.9g").encode("ascii"))
+
+    atomic_write(path, write, overwrite=overwrite)
+
+
+# ------------------------------------------------------------------------------- any point cloud
+def _check_cloud(path, points, normals):
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise CloudFormatError(f"{path}: points must have shape (n, 3), got {points.shape}")
+    if len(points) == 0:
+        raise CloudFormatError(f"{path}: the cloud holds no points")
+    if not np.isfinite(points).all():
+        row = int(np.nonzero(~np.isfinite(points).all(1))[0][0])
+        raise CloudFormatError(f"{path}: point {row} has NaN or Inf coordinates; repair or remove it")
+    if normals is not None and normals.shape != points.shape:
+        raise CloudFormatError(f"{path}: normals have shape {normals.shape} but points {points.shape}")
+
+
+def read_point_cloud(path, use_cache=True):
+    """Read a cloud from .xyz/.txt/.pts (3 columns, or 6 = points + normals), .ply, .npy ((n,3) or
+    (n,6)) or .npz (arrays 'points' and optionally 'normals'). A PCPNet-style sibling `.normals`
+    file is used when the cloud itself has none. Returns (points float32 (n,3), normals or None)."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no such file")
+    ext = os.path.splitext(path)[1].lower()
+    normals = None
+    if ext in TEXT_EXTENSIONS:
+        table = read_text_array(path)
+        if table.shape[1] < 3:
+            raise CloudFormatError(f"{path}: rows need at least 3 numbers (x y z), found {table.shape[1]}")
+        points = table[:, :3]
+        if table.shape[1] >= 6:
+            normals = table[:, 3:6]
+    elif ext == ".ply":
+        points, normals = _ply_vertex_arrays(path, read_ply(path))
+    elif ext == ".npy":
+        table = np.load(path, allow_pickle=False)
+        if table.ndim != 2 or table.shape[1] not in (3, 6):
+            raise CloudFormatError(f"{path}: a .npy cloud must have shape (n, 3) or (n, 6), got {table.shape}")
+        points, normals = table[:, :3], (table[:, 3:6] if table.shape[1] == 6 else None)
+    elif ext == ".npz":
+        with np.load(path, allow_pickle=False) as z:
+            if "points" not in z:
+                raise CloudFormatError(f"{path}: a .npz cloud needs an array named 'points' (has {', '.join(z.files)})")
+            points = z["points"]
+            normals = z["normals"] if "normals" in z else None
+    else:
+        raise CloudFormatError(f"{path}: unknown point-cloud extension {ext!r}; use one of {', '.join(CLOUD_EXTENSIONS)}")
+    points = np.asarray(points, dtype=np.float32)
+    if normals is None:
+        sibling = os.path.splitext(path)[0] + ".normals"
+        if os.path.isfile(sibling):
+            normals = _cached_text_array(sibling, 3, use_cache) if use_cache else read_text_array(sibling, 3)
+    normals = None if normals is None else np.asarray(normals, dtype=np.float32)
+    _check_cloud(path, points, normals)
+    return points, normals
+
+
+def write_point_cloud(path, points, normals=None, overwrite=False):
+    """Write a cloud in the format its extension names (.ply binary, .xyz/.txt/.pts text, .npy, .npz).
+    Text formats put normals in a PCPNet-style sibling `.normals` file for .xyz, in columns 4-6 else."""
+    path = os.fspath(path)
+    ext = os.path.splitext(path)[1].lower()
+    points = np.asarray(points, dtype=np.float32)
+    normals = None if normals is None else np.asarray(normals, dtype=np.float32)
+    _check_cloud(path, points, normals)
+    if ext == ".ply":
+        write_ply(path, points, normals, overwrite=overwrite)
+    elif ext == ".xyz":
+        write_text_array(path, points, overwrite=overwrite)
+        if normals is not None:
+            write_text_array(os.path.splitext(path)[0] + ".normals", normals, overwrite=overwrite)
+    elif ext in (".txt", ".pts"):
+        write_text_array(path, points if normals is None else np.concatenate([points, normals], 1),
+                         overwrite=overwrite)
+    elif ext == ".npy":
+        table = points if normals is None else np.concatenate([points, normals], 1)
+        atomic_write(path, lambda f: np.save(f, table), overwrite=overwrite)
+    elif ext == ".npz":
+        arrays = {"points": points} if normals is None else {"points": points, "normals": normals}
+        atomic_write(path, lambda f: np.savez(f, **arrays), overwrite=overwrite)
+    else:
+        raise ValueError(f"{path}: unknown point-cloud extension {ext!r}; use one of {', '.join(CLOUD_EXTENSIONS)}")

@@ -1,0 +1,131 @@
+"""PCA and jet normals through msecnet.ops.knn: exactness on simple surfaces, an independent numpy +
+scipy implementation, invariances, errors, CPU/CUDA agreement and Open3D on the official armadillo."""
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from msecnet import io, ops
+from msecnet.baselines import estimate_normals_classical
+
+
+def _native_knn():
+    try:
+        return torch._C._dispatch_has_kernel_for_dispatch_key("msecnet::knn", "CPU")
+    except RuntimeError:
+        return False
+
+
+@pytest.fixture(autouse=True)
+def backend():
+    """The compiled kernels where they are built, else the pure-PyTorch references."""
+    with ops.use_backend("native" if _native_knn() else "reference"):
+        yield ops.get_backend()
+
+
+def _angles(a, b):
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    cos = np.abs((a * b).sum(1)) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
+    return np.degrees(np.arccos(np.clip(cos, 0, 1)))
+
+
+def _paraboloid(n=2500, seed=0):
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-1, 1, size=(n, 2))
+    z = 0.5 * xy[:, 0] ** 2 - 0.3 * xy[:, 1] ** 2 + 0.2 * xy[:, 0] * xy[:, 1]
+    p = np.c_[xy, z]
+    grad = np.c_[-(xy[:, 0] + 0.2 * xy[:, 1]), -(-0.6 * xy[:, 1] + 0.2 * xy[:, 0]), np.ones(n)]
+    return p, grad / np.linalg.norm(grad, axis=1, keepdims=True)
+
+
+@pytest.mark.parametrize("method", ["pca", "jet"])
+def test_plane_is_exact(method):
+    rng = np.random.default_rng(1)
+    basis = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    p = rng.uniform(-1, 1, size=(1500, 2)) @ basis[:, :2].T + 3.0
+    est = estimate_normals_classical(p, method, 16).numpy()
+    assert _angles(est, np.tile(basis[:, 2], (1500, 1))).max() < 1e-5
+
+
+def test_jet_fits_a_quadric_and_beats_pca():
+    p, n = _paraboloid()
+    inner = np.nonzero(np.abs(p[:, :2]).max(1) < 0.8)[0]  # away from the border
+    jet = estimate_normals_classical(p, "jet", 20, query_idx=inner).numpy()
+    pca = estimate_normals_classical(p, "pca", 20, query_idx=inner).numpy()
+    # the fit is in the neighbourhood's PCA frame (as in CGAL), where the quadric is only nearly a
+    # quadric graph: hundredths of a degree remain, against PCA's curvature bias of ~0.65 degrees
+    assert _angles(jet, n[inner]).mean() < 0.05 and _angles(jet, n[inner]).max() < 0.2
+    assert _angles(pca, n[inner]).mean() > 10 * _angles(jet, n[inner]).mean()
+
+
+def test_pca_matches_an_independent_implementation():
+    """numpy eigh on neighbourhoods found by scipy's cKDTree (an independent kNN)."""
+    from scipy.spatial import cKDTree
+    rng = np.random.default_rng(5)
+    p = rng.normal(size=(1200, 3)) * [1.0, 0.7, 0.2]
+    _, idx = cKDTree(p).query(p, k=12)
+    nb = p[idx] - p[idx].mean(1, keepdims=True)
+    want = np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))[1][:, :, 0]
+    got = estimate_normals_classical(p, "pca", 12).numpy()
+    assert np.percentile(_angles(got, want), 99) < 1e-6
+
+
+@pytest.mark.parametrize("method", ["pca", "jet"])
+def test_rigid_motion_and_subset_equivariance(method):
+    p, _ = _paraboloid(1500, seed=2)
+    rng = np.random.default_rng(3)
+    rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    full = estimate_normals_classical(p, method, 16).numpy()
+    moved = estimate_normals_classical(p @ rot.T + [5.0, -2.0, 1.0], method, 16).numpy()
+    assert np.percentile(_angles(moved, full @ rot.T), 99) < 1e-4
+    sub = np.array([7, 0, 1499, 300])
+    np.testing.assert_allclose(estimate_normals_classical(p, method, 16, query_idx=sub).numpy(), full[sub])
+    assert torch.is_tensor(estimate_normals_classical(torch.from_numpy(p).float(), method, 16))
+
+
+def test_bad_input_errors():
+    p = np.random.default_rng(0).normal(size=(10, 3))
+    with pytest.raises(ValueError, match="only 10 points|has 10 points"):
+        estimate_normals_classical(p, "pca", 16)
+    with pytest.raises(ValueError, match="jet needs an integer k >= 6"):
+        estimate_normals_classical(p, "jet", 4)
+    with pytest.raises(ValueError, match="unknown classical method"):
+        estimate_normals_classical(p, "mls", 8)
+    with pytest.raises(ValueError, match=r"shape \(n, 3\)"):
+        estimate_normals_classical(p[:, :2], "pca", 3)
+    bad = p.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        estimate_normals_classical(bad, "pca", 4)
+
+
+def test_duplicate_points_give_finite_normals():
+    p = np.repeat(np.random.default_rng(0).normal(size=(50, 3)), 20, axis=0)
+    for method in ("pca", "jet"):
+        assert torch.isfinite(estimate_normals_classical(p, method, 16)).all()
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("method", ["pca", "jet"])
+def test_cuda_agrees_with_cpu(method):
+    p, _ = _paraboloid(3000, seed=4)
+    cpu = estimate_normals_classical(p, method, 24).numpy()
+    gpu = estimate_normals_classical(p, method, 24, device="cuda").cpu().numpy()
+    assert np.percentile(_angles(cpu, gpu), 99.9) < 1e-3
+
+
+def test_pca_matches_open3d_on_official_armadillo(shared_dir, backend):
+    """PCA, k = 16, on the .pidx points of the official armadillo100k agrees with Open3D's
+    estimate_normals(KDTreeSearchParamKNN(16)) to 0.01 degrees (all 5000 points with the compiled
+    kernels; the first 200 on the slow pure-PyTorch reference)."""
+    o3d = pytest.importorskip("open3d")
+    shape = io.read_pcpnet_shape(os.path.join(shared_dir, "data", "pcpnet"), "armadillo100k")
+    query = shape.pidx if backend == "native" else shape.pidx[:200]
+    ours = estimate_normals_classical(shape.points, "pca", 16, query_idx=query).numpy()
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(shape.points.astype(np.float64)))
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=16))
+    theirs = np.asarray(cloud.normals)[query]
+    assert _angles(ours, theirs).max() < 0.01
+    rmse = lambda n: np.sqrt(np.mean(_angles(n, shape.normals[query]) ** 2))  # noqa: E731
+    assert abs(rmse(ours) - rmse(theirs)) < 0.01

@@ -1,0 +1,187 @@
+"""The evaluation protocol: metrics, list handling (the protocol lists, any subset, a plain folder),
+the real PCPNet layout, the report files and pictures, and the `evaluate` / `predict` commands."""
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from msecnet import evaluation, io, ops
+from msecnet.cli import main
+from msecnet.data import suite
+from msecnet.evaluation import metrics, report
+
+
+def _native_knn():
+    try:
+        return torch._C._dispatch_has_kernel_for_dispatch_key("msecnet::knn", "CPU")
+    except RuntimeError:
+        return False
+
+
+@pytest.fixture(autouse=True)
+def backend():
+    with ops.use_backend("native" if _native_knn() else "reference"):
+        yield
+
+
+def _has_matplotlib():
+    try:
+        import matplotlib  # noqa: F401
+        return True
+    except ImportError:
+        return False
+
+
+# ------------------------------------------------------------------------------------- metrics
+def test_angle_errors_are_unoriented():
+    gt = np.array([[0, 0, 1.0], [0, 0, 1], [1, 0, 0], [0, 1, 0]])
+    pred = np.array([[0, 0, -2.0], [0, 1, 1], [1, 1e-9, 0], [1, 0, 0]])
+    np.testing.assert_allclose(metrics.angle_errors(pred, gt), [0, 45, 0, 90], atol=1e-6)
+    errors = np.array([3.0, 4.0, 12.0, 40.0])
+    assert metrics.rmse(errors) == pytest.approx(np.sqrt((9 + 16 + 144 + 1600) / 4))
+    assert metrics.pgp(errors) == {5: 0.5, 10: 0.5, 15: 0.75, 20: 0.75, 25: 0.75, 30: 0.75}
+    angles, share = metrics.pgp_curve(errors)
+    assert share[0] == 0 and share[-1] == 1 and (np.diff(share) >= 0).all()
+    with pytest.raises(ValueError, match="NaN"):
+        metrics.angle_errors(np.full((1, 3), np.nan), gt[:1])
+    with pytest.raises(ValueError, match="zero-length"):
+        metrics.angle_errors(np.zeros((1, 3)), gt[:1])
+
+
+# ----------------------------------------------------------------------------------- test data
+def _protocol_folder(root, n=1500):
+    """A PCPNet-layout folder with all six protocol lists, two analytic clouds per list."""
+    names = {}
+    for list_name, suffix in suite.TEST_LISTS:
+        names[list_name] = []
+        for shape in ("sphere_analytic", "torus_analytic"):
+            cloud = f"{shape}{suffix}"
+            points, normals, pidx = suite.make_cloud(suite.analytic_source(shape), suffix, n, 300,
+                                                     suite.cloud_seed(cloud))
+            io.write_pcpnet_shape(root, cloud, points, normals, pidx=pidx)
+            names[list_name].append(cloud)
+        io.write_list(os.path.join(root, "list", list_name + ".txt"), names[list_name])
+    return names
+
+
+@pytest.fixture(scope="module")
+def protocol_dir(tmp_path_factory):
+    root = str(tmp_path_factory.mktemp("protocol"))
+    return root, _protocol_folder(root)
+
+
+def test_evaluate_protocol_lists(protocol_dir):
+    root, names = protocol_dir
+    with ops.use_backend("native" if _native_knn() else "reference"):
+        results, per_point = evaluation.evaluate(root, method="jet", k=16, show_progress=False)
+    assert list(results["lists"]) == list(evaluation.PROTOCOL_LISTS)
+    # every number is recomputed here from the returned per-point errors and a direct estimate
+    cloud = names["testset_no_noise"][0]
+    points, normals, pidx = evaluation.load_cloud(root, cloud)
+    direct = evaluation.predict_normals(points, "jet", 16, query_idx=pidx)
+    errors = metrics.angle_errors(direct, normals[pidx])
+    np.testing.assert_allclose(per_point[cloud][0], errors, atol=1e-4)
+    assert results["shapes"][cloud]["rmse"] == pytest.approx(metrics.rmse(errors), abs=1e-4)
+    for list_name, clouds in names.items():
+        assert results["lists"][list_name]["mean_rmse"] == pytest.approx(
+            np.mean([results["shapes"][c]["rmse"] for c in clouds]))
+    assert results["average"] == pytest.approx(np.mean([results["lists"][n]["mean_rmse"] for n in names]))
+    # noise hurts, as it must
+    lists = results["lists"]
+    assert lists["testset_no_noise"]["mean_rmse"] < lists["testset_med_noise"]["mean_rmse"] \
+        < lists["testset_high_noise"]["mean_rmse"]
+    table = report.table_markdown([results])
+    assert table.splitlines()[0] == ("| Method | No noise | Low noise | Med noise | High noise | Striped | Gradient "
+                                     "| Average |")
+    assert f"{results['average']:.2f}" in table.splitlines()[2]
+
+
+def test_subset_of_lists_has_no_average(protocol_dir):
+    root, _ = protocol_dir
+    results, _ = evaluation.evaluate(root, lists=["testset_low_noise"], method="pca", k=8, show_progress=False)
+    assert list(results["lists"]) == ["testset_low_noise"] and results["average"] is None
+    assert report.table_markdown([results]).splitlines()[2].endswith("| - |")
+
+
+def test_evaluate_command_writes_report_json_and_pictures(protocol_dir, tmp_path):
+    root, _ = protocol_dir
+    figures = _has_matplotlib()
+    args = ["evaluate", root, "--method", "pca", "--k", "12", "--list", "testset_no_noise", "testset_high_noise",
+            "--json", str(tmp_path / "r.json"), "--out", str(tmp_path / "out")] + ([] if figures else ["--no-figures"])
+    assert main(args) == 0
+    data = json.loads((tmp_path / "r.json").read_text())
+    assert data["method"] == "pca" and data["k"] == 12 and set(data["lists"]) == {"testset_no_noise",
+                                                                                   "testset_high_noise"}
+    errors = np.load(tmp_path / "r_errors.npz")
+    assert errors["sphere_analytic/errors"].shape == (300,)
+    assert (tmp_path / "out" / "report.md").read_text().startswith("# Normal estimation: PCA (k=12)")
+    if not figures:
+        pytest.skip("matplotlib is not installed: pictures not checked")
+    assert (tmp_path / "out" / "pgp.png").read_bytes()[:4] == b"\x89PNG"
+    assert (tmp_path / "out" / "renders" / "torus_analytic_noise_white_1.00e-01.png").is_file()
+
+
+def test_real_pcpnet_layout(shared_dir, tmp_path):
+    """The genuine files: lists present, most listed clouds absent or without ground truth; the
+    armadillo (trimmed to 100 evaluation points to stay fast on the reference kNN) is scored."""
+    src = os.path.join(shared_dir, "data", "pcpnet")
+    for ext in (".xyz", ".normals"):
+        shutil.copy(os.path.join(src, "armadillo100k" + ext), tmp_path)
+    shutil.copytree(os.path.join(src, "list"), tmp_path / "list")
+    pidx = io.read_index_file(os.path.join(src, "armadillo100k.pidx"))[:100]
+    io.write_text_array(tmp_path / "armadillo100k.pidx", pidx, fmt="%d")
+    shutil.copy(os.path.join(src, "fandisk100k.xyz"), tmp_path)  # points only
+    results, _ = evaluation.evaluate(str(tmp_path), lists=["trainingset_whitenoise"], method="pca", k=16,
+                                     show_progress=False)
+    entry = results["lists"]["trainingset_whitenoise"]
+    assert entry["clouds"] == ["armadillo100k"]
+    assert entry["skipped"]["fandisk100k"] == "no ground-truth normals"
+    assert len(entry["skipped"]) == 31
+    assert 5 < results["shapes"]["armadillo100k"]["rmse"] < 15  # PCA k=16 on 5000 points: 9.23
+    with pytest.raises(FileNotFoundError, match="list 'testset_nope' not found"):
+        evaluation.evaluate(str(tmp_path), lists=["testset_nope"], method="pca")
+
+
+def test_user_folder_without_lists(tmp_path):
+    rng = np.random.Generator(np.random.PCG64(4))
+    p, n = suite.sample_with_density(suite.ANALYTIC_SHAPES["sphere_analytic"], 800, rng)
+    io.write_point_cloud(tmp_path / "ball.ply", p, n)
+    io.write_point_cloud(tmp_path / "ball2.xyz", p, n)  # + ball2.normals
+    io.write_point_cloud(tmp_path / "no_truth.ply", p)
+    results, _ = evaluation.evaluate(str(tmp_path), method="pca", k=10, show_progress=False)
+    assert results["lists"][evaluation.FOLDER_LIST]["clouds"] == ["ball.ply", "ball2"]
+    assert results["shapes"]["ball.ply"]["n_eval"] == 800
+    assert results["shapes"]["ball.ply"]["rmse"] == pytest.approx(results["shapes"]["ball2"]["rmse"], abs=1e-3)
+    assert results["shapes"]["ball.ply"]["rmse"] < 3
+
+
+def test_msecnet_method_goes_through_inference(monkeypatch):
+    """--method msecnet calls msecnet.inference.estimate_normals(points, model=..., device=...)."""
+    import msecnet.inference as inference
+    calls = {}
+
+    def fake(points, model=None, device=None, **kw):
+        calls.update(model=model, device=device, n=len(points))
+        return np.tile([0, 0, 1.0], (len(points), 1))
+
+    monkeypatch.setattr(inference, "estimate_normals", fake)
+    out = evaluation.predict_normals(np.zeros((5, 3)), "msecnet", device="cpu", query_idx=[1, 3], model="m")
+    assert out.shape == (2, 3) and calls == {"model": "m", "device": "cpu", "n": 5}
+    with pytest.raises(ValueError, match="unknown method"):
+        evaluation.predict_normals(np.zeros((5, 3)), "deepfit")
+
+
+def test_predict_command_for_classical_methods(tmp_path):
+    rng = np.random.Generator(np.random.PCG64(8))
+    p, n = suite.sample_with_density(suite.ANALYTIC_SHAPES["torus_analytic"], 1000, rng)
+    io.write_point_cloud(tmp_path / "t.xyz", p)
+    assert main(["predict", str(tmp_path / "t.xyz"), "--method", "jet", "--k", "16", "--device", "cpu",
+                 "-o", str(tmp_path / "t_out.ply")]) == 0
+    q, m = io.read_point_cloud(tmp_path / "t_out.ply")
+    np.testing.assert_allclose(q, p, atol=1e-6)
+    assert np.sqrt(np.mean(metrics.angle_errors(m, n) ** 2)) < 2
+    assert main(["predict", str(tmp_path / "t.xyz"), "--method", "jet", "--device", "cpu",
+                 "-o", str(tmp_path / "t_out.ply")]) == 2  # refuses to overwrite

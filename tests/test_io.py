@@ -1,0 +1,229 @@
+"""Point-cloud I/O, the PCPNet layout (on the genuine files too) and the pclouds.zip download
+(against a loopback HTTP server serving a zip made here)."""
+import http.server
+import os
+import socket
+import threading
+import zipfile
+
+import numpy as np
+import pytest
+
+from msecnet import io
+from msecnet.data import pcpnet
+
+
+def _cloud(n=500, seed=0):
+    rng = np.random.default_rng(seed)
+    p = rng.normal(size=(n, 3)).astype(np.float32)
+    nrm = rng.normal(size=(n, 3))
+    return p, (nrm / np.linalg.norm(nrm, axis=1, keepdims=True)).astype(np.float32)
+
+
+# ------------------------------------------------------------------------------------ PCPNet layout
+def test_pcpnet_shape_roundtrip_and_cache(tmp_path):
+    p, n = _cloud()
+    curv = np.random.default_rng(1).normal(size=(500, 2))
+    pidx = np.array([4, 0, 99, 250])
+    io.write_pcpnet_shape(tmp_path, "s", p, n, curv, pidx)
+    shape = io.read_pcpnet_shape(tmp_path, "s")
+    np.testing.assert_allclose(shape.points, p, atol=1e-6)
+    np.testing.assert_allclose(shape.normals, n, atol=1e-6)
+    np.testing.assert_allclose(shape.curv, curv, atol=1e-6)
+    assert shape.points.dtype == np.float32 and shape.pidx.tolist() == [4, 0, 99, 250]
+    cache = tmp_path / "s.xyz.npy"
+    assert cache.is_file()
+    np.testing.assert_array_equal(np.load(cache), shape.points)
+    # a text file newer than its cache wins
+    io.write_pcpnet_shape(tmp_path, "s", p + 1, overwrite=True)
+    os.utime(tmp_path / "s.xyz", (os.path.getmtime(cache) + 10,) * 2)
+    np.testing.assert_allclose(io.read_pcpnet_shape(tmp_path, "s").points, p + 1, atol=1e-6)
+
+
+def test_writers_refuse_to_overwrite(tmp_path):
+    p, _ = _cloud()
+    io.write_point_cloud(tmp_path / "a.xyz", p)
+    before = (tmp_path / "a.xyz").read_bytes()
+    with pytest.raises(FileExistsError, match="overwrite"):
+        io.write_point_cloud(tmp_path / "a.xyz", p + 5)
+    assert (tmp_path / "a.xyz").read_bytes() == before
+    assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
+
+
+def test_lists_crlf(tmp_path):
+    io.write_list(tmp_path / "l.txt", ["a100k", "b100k_noise_white_1.00e-02"])
+    assert (tmp_path / "l.txt").read_bytes() == b"a100k\r\nb100k_noise_white_1.00e-02\r\n"
+    (tmp_path / "m.txt").write_bytes(b"x\r\n\r\ny\n")
+    assert io.read_list(tmp_path / "m.txt") == ["x", "y"]
+    with pytest.raises(io.CloudFormatError, match="names no clouds"):
+        (tmp_path / "e.txt").write_bytes(b"\r\n")
+        io.read_list(tmp_path / "e.txt")
+
+
+def test_malformed_text_names_file_and_line(tmp_path):
+    path = tmp_path / "bad.xyz"
+    path.write_text("0 0 0\n1 1 1\n2 x 2\n")
+    with pytest.raises(io.CloudFormatError, match=r"bad\.xyz, line 3: field 2 is not a number"):
+        io.read_point_cloud(path)
+    path.write_text("0 0 0\n1 1\n")
+    with pytest.raises(io.CloudFormatError, match=r"line 2"):
+        io.read_point_cloud(path)
+    path.write_text("0 0 0\nnan 1 1\n")
+    with pytest.raises(io.CloudFormatError, match="NaN"):
+        io.read_point_cloud(path)
+    (tmp_path / "p.pidx").write_text("0\n5\n5\n")
+    with pytest.raises(io.CloudFormatError, match="repeated"):
+        io.read_index_file(tmp_path / "p.pidx")
+    with pytest.raises(io.CloudFormatError, match="0-based"):
+        io.read_index_file(tmp_path / "p.pidx", num_points=3)
+    with pytest.raises(FileNotFoundError, match="missing.xyz"):
+        io.read_point_cloud(tmp_path / "missing.xyz")
+
+
+# ---------------------------------------------------------------------------------- general clouds
+@pytest.mark.parametrize("ext", [".ply", ".xyz", ".txt", ".pts", ".npy", ".npz"])
+@pytest.mark.parametrize("with_normals", [True, False])
+def test_cloud_roundtrip(tmp_path, ext, with_normals):
+    p, n = _cloud()
+    io.write_point_cloud(tmp_path / ("c" + ext), p, n if with_normals else None)
+    q, m = io.read_point_cloud(tmp_path / ("c" + ext))
+    np.testing.assert_allclose(q, p, atol=1e-6)
+    if with_normals:
+        np.testing.assert_allclose(m, n, atol=1e-6)
+    else:
+        assert m is None
+
+
+def test_ply_ascii_and_big_endian(tmp_path):
+    p, n = _cloud(50)
+    io.write_ply(tmp_path / "a.ply", p, n, binary=False)
+    q, m = io.read_point_cloud(tmp_path / "a.ply")
+    np.testing.assert_allclose(q, p, atol=1e-6)
+    np.testing.assert_allclose(m, n, atol=1e-6)
+    # a big-endian file with extra properties (double coordinates, a colour) and a face list
+    header = ("ply\nformat binary_big_endian 1.0\nelement vertex 50\nproperty double x\nproperty double y\n"
+              "property double z\nproperty uchar red\nelement face 1\nproperty list uchar int vertex_indices\n"
+              "end_header\n").encode()
+    rec = np.zeros(50, dtype=[("x", ">f8"), ("y", ">f8"), ("z", ">f8"), ("r", "u1")])
+    rec["x"], rec["y"], rec["z"] = p[:, 0], p[:, 1], p[:, 2]
+    face = np.array([3], ">u1").tobytes() + np.array([0, 1, 2], ">i4").tobytes()
+    (tmp_path / "b.ply").write_bytes(header + rec.tobytes() + face)
+    q, m = io.read_point_cloud(tmp_path / "b.ply")
+    np.testing.assert_allclose(q, p, atol=1e-6)
+    assert m is None
+
+
+def test_ply_errors(tmp_path):
+    p, _ = _cloud(50)
+    io.write_ply(tmp_path / "a.ply", p)
+    data = (tmp_path / "a.ply").read_bytes()
+    (tmp_path / "t.ply").write_bytes(data[:-30])
+    with pytest.raises(io.CloudFormatError, match=r"t\.ply: the file ends inside element 'vertex'"):
+        io.read_point_cloud(tmp_path / "t.ply")
+    (tmp_path / "h.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nend_header\n1\n2\n")
+    with pytest.raises(io.CloudFormatError, match="lacks properties y, z"):
+        io.read_point_cloud(tmp_path / "h.ply")
+    (tmp_path / "f.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n"
+                                     b"property float z\nend_header\n1 2 3\n4 five 6\n")
+    with pytest.raises(io.CloudFormatError, match=r"f\.ply, line 9"):
+        io.read_point_cloud(tmp_path / "f.ply")
+    (tmp_path / "n.ply").write_bytes(b"plx\n")
+    with pytest.raises(io.CloudFormatError, match="not a PLY file"):
+        io.read_point_cloud(tmp_path / "n.ply")
+
+
+# -------------------------------------------------------------------------- the genuine PCPNet files
+def test_genuine_pcpnet_files(shared_dir, tmp_path):
+    folder = os.path.join(shared_dir, "data", "pcpnet")
+    shape = io.read_pcpnet_shape(folder, "armadillo100k")  # a read-only folder: no cache, no error
+    assert shape.points.shape == (100000, 3) and shape.normals.shape == (100000, 3)
+    assert shape.curv.shape == (100000, 2) and shape.pidx.shape == (5000,)
+    assert np.unique(shape.pidx).size == 5000 and shape.pidx.max() < 100000
+    np.testing.assert_allclose(np.linalg.norm(shape.normals, axis=1), 1, atol=1e-5)
+    lists = pcpnet.available_lists(folder)
+    all_test = io.read_list(lists["testset_all"])
+    assert len(all_test) == 108 and not any("\r" in n for n in all_test)
+    assert len(io.read_list(lists["trainingset_whitenoise"])) == 32
+    assert all(len(io.read_list(lists[n])) == 19 for n in
+               ("testset_no_noise", "testset_low_noise", "testset_med_noise", "testset_high_noise"))
+    bunny = io.read_pcpnet_shape(folder, "bunny100k")
+    assert bunny.pidx is None and bunny.normals is not None
+    points, normals = io.read_point_cloud(os.path.join(folder, "bunny100k.xyz"), use_cache=False)
+    np.testing.assert_array_equal(points, bunny.points)  # sibling .normals picked up
+    np.testing.assert_array_equal(normals, bunny.normals)
+
+
+# ------------------------------------------------------------------------------------- download
+class _RangeHandler(http.server.BaseHTTPRequestHandler):
+    payload = b""
+    ranges = []
+
+    def do_GET(self):
+        start = 0
+        rng = self.headers.get("Range")
+        type(self).ranges.append(rng)
+        if rng:
+            start = int(rng.split("=")[1].split("-")[0])
+            if start >= len(self.payload):
+                self.send_response(416)
+                self.end_headers()
+                return
+            self.send_response(206)
+            self.send_header("Content-Range", f"bytes {start}-{len(self.payload) - 1}/{len(self.payload)}")
+        else:
+            self.send_response(200)
+        body = self.payload[start:]
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        self.wfile.write(body)
+
+    def log_message(self, *args):
+        pass
+
+
+@pytest.fixture
+def zip_server(tmp_path):
+    src = tmp_path / "pclouds.zip"
+    with zipfile.ZipFile(src, "w") as z:
+        z.writestr("pclouds/a100k.xyz", "0 0 0\n1 1 1\n1 0 0\n")
+        z.writestr("pclouds/a100k.normals", "0 0 1\n0 0 1\n0 0 1\n")
+        z.writestr("pclouds/testset_x.txt", "a100k\r\n")
+    _RangeHandler.payload, _RangeHandler.ranges = src.read_bytes(), []
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _RangeHandler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    yield f"http://127.0.0.1:{server.server_address[1]}/pclouds.zip", _RangeHandler
+    server.shutdown()
+    server.server_close()
+
+
+def test_download_unpack_and_resume(tmp_path, zip_server):
+    url, handler = zip_server
+    out = tmp_path / "data"
+    names = pcpnet.download_pcpnet(str(out), url=url, show_progress=False)
+    assert sorted(names) == ["a100k.normals", "a100k.xyz", "testset_x.txt"]
+    assert (out / "list" / "testset_x.txt").is_file() and (out / "a100k.xyz").is_file()
+    assert io.read_pcpnet_shape(str(out), "a100k").normals.shape == (3, 3)
+    # resume: half of the file is already there as .part
+    again = tmp_path / "again"
+    again.mkdir()
+    (again / "pclouds.zip.part").write_bytes(handler.payload[:40])
+    pcpnet.download_pcpnet(str(again), url=url, show_progress=False)
+    assert handler.ranges[-1] == "bytes=40-"
+    assert (again / "pclouds.zip").read_bytes() == handler.payload
+
+
+def test_download_integrity_and_offline(tmp_path, zip_server):
+    url, handler = zip_server
+    with pytest.raises(pcpnet.DownloadError, match="sha256"):
+        pcpnet.download_pcpnet(str(tmp_path / "d"), url=url, sha256="0" * 64, show_progress=False)
+    bad = tmp_path / "bad.zip"
+    bad.write_bytes(handler.payload[:-60])
+    with pytest.raises(pcpnet.DownloadError, match="not a valid zip"):
+        pcpnet.download_pcpnet(str(tmp_path / "e"), zip_path=str(bad))
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with pytest.raises(pcpnet.DownloadError, match="geometry.cs.ucl.ac.uk"):
+        pcpnet.download_pcpnet(str(tmp_path / "f"), url=f"http://127.0.0.1:{port}/pclouds.zip", timeout=2,
+                               show_progress=False)
