@@ -35,6 +35,19 @@ step_bench-train() {
   python benchmarks/bench_train.py --backend reference --d-fused 512 --precision fp32 --warmup 1 --iters 2 \
     --json "$OUT/bench_train_reference.json"
 }
+# The suite is regenerated there from the carried CGAL meshes (the clouds are too big to carry).
+step_suite() { python -m msecnet.cli data make-suite data_cache/suite --meshes .carry/meshes --jobs 12 > "$OUT/suite.log" 2>&1; }
+step_suite-bg() { step_suite & }
+# A resumable run of the specified protocol; TRAIN_MINUTES of it per call, then its state to $OUT.
+step_train() {
+  local run=runs/${RUN:-d512} resume=""
+  [ -f "$run/checkpoints/last/index.json" ] && resume=--resume
+  wait  # for a background suite step
+  python -m msecnet.cli train data_cache/suite --out "$run" $resume --d-fused "${D_FUSED:-512}" ${TRAIN_ARGS:-} \
+    --precision "${PRECISION:-tf32}" --device cuda --time-limit "${TRAIN_MINUTES:-6}" --checkpoint-minutes 3
+  cp "$run/log.jsonl" "$OUT/${RUN:-d512}_log.jsonl"
+  mkdir -p "$OUT/${RUN:-d512}_last" && cp "$run"/checkpoints/last/* "$OUT/${RUN:-d512}_last/"
+}
 step_bench-infer() { python benchmarks/bench_inference.py --device cuda --json "$OUT/bench_inference.json"; }
 
 TEST_FILES=(${TEST_FILES:-test_ops_fps.py test_ops_knn.py test_ops_interpolate.py test_ops_aggregate.py test_compat_pointops.py test_model.py test_inference.py})
