@@ -53,7 +53,7 @@ setup(
     version="0.1.0",
     description="MSECNet surface normals for point clouds on hand-written CPU and CUDA kernels",
     packages=find_packages(include=["msecnet", "msecnet.*"]),
-    package_data={"msecnet": ["weights/*", "assets/*"]},
+    package_data={"msecnet": ["weights/*", "assets/*.xyz", "assets/*.normals"]},
     python_requires=">=3.10",
     install_requires=["torch>=2.4", "numpy", "scipy"],
     extras_require={
