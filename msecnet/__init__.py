@@ -5,3 +5,5 @@ from .model import MSECNet, MSECNetConfig
 from .pretrained import load_pretrained
 
 __version__ = "0.1.0"
+
+__all__ = ["ops", "estimate_normals", "MSECNet", "MSECNetConfig", "load_pretrained", "__version__"]

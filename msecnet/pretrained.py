@@ -1,11 +1,12 @@
 """Shipped weights: `msecnet/weights/<name>.pt` (config + state dict, at most 16 MB, float16 where
 needed to fit) beside `<name>.json`, the model card (data, protocol, epochs, commit, losses, sha256
 of the .pt). `save_weights` writes both; `load_pretrained` checks the hash and builds the model."""
-import hashlib
 import json
 import os
 
 import torch
+
+from .utils import file_sha256
 
 WEIGHTS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "weights")
 FORMAT = "msecnet-weights-v1"
@@ -18,14 +19,6 @@ def available():
     if not os.path.isdir(WEIGHTS_DIR):
         return []
     return sorted(f[:-5] for f in os.listdir(WEIGHTS_DIR) if f.endswith(".json"))
-
-
-def sha256(path):
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def save_weights(model, path, card, half=None):
@@ -43,7 +36,7 @@ def save_weights(model, path, card, half=None):
         os.remove(tmp)
         raise ValueError(f"{path}: weights would take more than 16 MB even in float16")
     os.replace(tmp, path)
-    card = dict(card, file=os.path.basename(path), sha256=sha256(path), dtype="float16" if half else "float32")
+    card = dict(card, file=os.path.basename(path), sha256=file_sha256(path), dtype="float16" if half else "float32")
     with open(os.path.splitext(path)[0] + ".json", "w") as f:
         json.dump(card, f, indent=2)
     return card
@@ -60,7 +53,7 @@ def load_weights(path, device="cpu"):
     if os.path.isfile(card_path):
         with open(card_path) as f:
             card = json.load(f)
-        if card.get("sha256") and card["sha256"] != sha256(path):
+        if card.get("sha256") and card["sha256"] != file_sha256(path):
             raise RuntimeError(f"{path} does not match the sha256 in {card_path}: the file is corrupt; reinstall msecnet")
     blob = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:

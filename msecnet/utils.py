@@ -1,5 +1,15 @@
 """Small shared helpers."""
+import hashlib
 import sys
+
+
+def file_sha256(path):
+    """Hex sha256 of a file, read in 1 MiB blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def progress(iterable=None, total=None, desc=None, disable=None, unit="it"):

@@ -41,3 +41,14 @@ def seed():
     torch.manual_seed(s)
     print(f"seed={s}")
     return s
+
+
+@pytest.fixture
+def built_backend():
+    """The compiled kernels where this checkout has them, else the pure-PyTorch references (so the
+    Python-level tests also run in an unbuilt source tree)."""
+    from msecnet import ops
+    from msecnet.ops import _lib
+
+    with ops.use_backend("reference" if _lib._LOAD_ERROR is not None else "native"):
+        yield ops.get_backend()

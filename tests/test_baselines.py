@@ -6,22 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from msecnet import io, ops
+from msecnet import io
 from msecnet.baselines import estimate_normals_classical
 
 
-def _native_knn():
-    try:
-        return torch._C._dispatch_has_kernel_for_dispatch_key("msecnet::knn", "CPU")
-    except RuntimeError:
-        return False
-
-
-@pytest.fixture(autouse=True)
-def backend():
-    """The compiled kernels where they are built, else the pure-PyTorch references."""
-    with ops.use_backend("native" if _native_knn() else "reference"):
-        yield ops.get_backend()
+pytestmark = pytest.mark.usefixtures("built_backend")
 
 
 def _angles(a, b):
@@ -115,13 +104,13 @@ def test_cuda_agrees_with_cpu(method):
     assert np.percentile(_angles(cpu, gpu), 99.9) < 1e-3
 
 
-def test_pca_matches_open3d_on_official_armadillo(shared_dir, backend):
+def test_pca_matches_open3d_on_official_armadillo(shared_dir, built_backend):
     """PCA, k = 16, on the .pidx points of the official armadillo100k agrees with Open3D's
     estimate_normals(KDTreeSearchParamKNN(16)) to 0.01 degrees (all 5000 points with the compiled
     kernels; the first 200 on the slow pure-PyTorch reference)."""
     o3d = pytest.importorskip("open3d")
     shape = io.read_pcpnet_shape(os.path.join(shared_dir, "data", "pcpnet"), "armadillo100k")
-    query = shape.pidx if backend == "native" else shape.pidx[:200]
+    query = shape.pidx if built_backend == "native" else shape.pidx[:200]
     ours = estimate_normals_classical(shape.points, "pca", 16, query_idx=query).numpy()
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(shape.points.astype(np.float64)))
     cloud.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=16))

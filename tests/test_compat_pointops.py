@@ -3,7 +3,6 @@ pointops calls, on a small Point-Transformer-style block over a packed batch of 
 different sizes; plus the quirks the drop-in reproduces (int32 outputs, short-segment fill)."""
 import contextlib
 
-import pytest
 import torch
 
 import msecnet.ops as mops

@@ -6,25 +6,14 @@ import shutil
 
 import numpy as np
 import pytest
-import torch
 
-from msecnet import evaluation, io, ops
+from msecnet import evaluation, io
 from msecnet.cli import main
 from msecnet.data import suite
 from msecnet.evaluation import metrics, report
 
 
-def _native_knn():
-    try:
-        return torch._C._dispatch_has_kernel_for_dispatch_key("msecnet::knn", "CPU")
-    except RuntimeError:
-        return False
-
-
-@pytest.fixture(autouse=True)
-def backend():
-    with ops.use_backend("native" if _native_knn() else "reference"):
-        yield
+pytestmark = pytest.mark.usefixtures("built_backend")
 
 
 def _has_matplotlib():
@@ -75,8 +64,7 @@ def protocol_dir(tmp_path_factory):
 
 def test_evaluate_protocol_lists(protocol_dir):
     root, names = protocol_dir
-    with ops.use_backend("native" if _native_knn() else "reference"):
-        results, per_point = evaluation.evaluate(root, method="jet", k=16, show_progress=False)
+    results, per_point = evaluation.evaluate(root, method="jet", k=16, show_progress=False)
     assert list(results["lists"]) == list(evaluation.PROTOCOL_LISTS)
     # every number is recomputed here from the returned per-point errors and a direct estimate
     cloud = names["testset_no_noise"][0]

@@ -1,13 +1,12 @@
 """The PCPNet data layout (clouds in one folder, split lists in `list/` or beside them) and the
 download of the official `pclouds.zip` with progress, resume and integrity checks."""
-import hashlib
 import os
 import shutil
 import urllib.error
 import urllib.request
 import zipfile
 
-from ..utils import progress
+from ..utils import file_sha256, progress
 
 PCPNET_PAGE = "http://geometry.cs.ucl.ac.uk/projects/2018/pcpnet/"
 PCPNET_URL = PCPNET_PAGE + "pclouds.zip"
@@ -91,17 +90,9 @@ def download(url, dest, timeout=20.0, show_progress=True, chunk=1 << 20):
     return dest
 
 
-def sha256_of(path):
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def check_zip(path, sha256=None):
     """Integrity: an optional expected sha256, then every member's CRC."""
-    if sha256 and sha256_of(path).lower() != sha256.lower():
+    if sha256 and file_sha256(path).lower() != sha256.lower():
         raise DownloadError(f"{path}: sha256 does not match the expected {sha256}; delete it and download again")
     try:
         with zipfile.ZipFile(path) as z:

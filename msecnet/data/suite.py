@@ -19,7 +19,7 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 
 from .. import io
-from ..utils import progress
+from ..utils import file_sha256, progress
 from .mesh import face_geometry, read_mesh, sample_faces, sample_with_density
 
 SUITE_VERSION = 1
@@ -323,14 +323,6 @@ def fetch_cgal_meshes(cache_dir=None, names=None):
                                "run `apt-get update` first, or pass --meshes DIR with the .off files")
         extract_cgal_meshes(os.path.join(tmp, debs[0]), mesh_dir, names)
     return mesh_dir
-
-
-def file_sha256(path):
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def find_mesh(mesh_dir, name):
