@@ -191,10 +191,17 @@ def _run(model, xyz, target):
 
 
 def _assert_rel_close(a, b, name, rtol):
-    # Relative to the tensor's scale; the floor covers gradients that are zero in exact arithmetic
-    # (biases feeding a BatchNorm), where both sides hold only rounding noise.
-    scale = float(b.abs().max())
-    torch.testing.assert_close(a, b, rtol=rtol, atol=rtol * scale + 1e-7, msg=lambda m: f"{name}: {m}")
+    """Norm-wise relative error ||a - b|| / ||b|| (METHOD.md's measure)."""
+    err = float(torch.linalg.vector_norm((a - b).double()))
+    ref = float(torch.linalg.vector_norm(b.double()))
+    assert err <= rtol * ref, f"{name}: relative error {err / max(ref, 1e-30):.3g} > {rtol}"
+
+
+def _flat(grads):
+    # All parameters' gradients as one vector: gradients that are zero in exact arithmetic (biases
+    # feeding a BatchNorm, θ's bias that cancels in u_j - u_i) hold rounding noise only and would make
+    # per-tensor relative errors meaningless.
+    return torch.cat([g.reshape(-1) for g in grads.values()])
 
 
 # In training mode, BatchNorm over a freshly initialised model amplifies 1-ulp differences (the
@@ -218,8 +225,7 @@ def test_native_backend_equals_reference(device, backbone, dtype, train_mode, rt
     with ops.use_backend("reference"):
         pred_r, grads_r = _run(model, xyz, target)
     _assert_rel_close(pred_n, pred_r, "output", rtol)
-    for name in grads_r:
-        _assert_rel_close(grads_n[name], grads_r[name], name, rtol)
+    _assert_rel_close(_flat(grads_n), _flat(grads_r), "gradients", rtol)
 
 
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])

@@ -60,6 +60,13 @@ def interpolation(query_xyz, ref_xyz, k=3):
     return Interpolation(rows, ops.inverse_distance_weights(dist2).reshape(rows.shape))
 
 
+def fold_batchnorm(weight, bias, bn):
+    """Weight and bias of Linear followed by an eval-mode BatchNorm as one Linear: inference then
+    skips a full pass over the activations for every BatchNorm."""
+    scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+    return weight * scale.unsqueeze(1), (bias - bn.running_mean) * scale + bn.bias
+
+
 class LBR(nn.Module):
     """Linear -> BatchNorm1d -> ReLU (leaky when negative_slope > 0) on (..., C) features, the
     BatchNorm taken over all leading entries."""
@@ -72,8 +79,12 @@ class LBR(nn.Module):
 
     def forward(self, x):
         lead = x.shape[:-1]
-        y = self.bn(self.linear(x.reshape(-1, x.shape[-1])))
-        y = F.leaky_relu(y, self.negative_slope) if self.negative_slope else F.relu(y)
+        x = x.reshape(-1, x.shape[-1])
+        if self.training:
+            y = self.bn(self.linear(x))
+        else:
+            y = F.linear(x, *fold_batchnorm(self.linear.weight, self.linear.bias, self.bn))
+        y = F.leaky_relu(y, self.negative_slope, inplace=True) if self.negative_slope else F.relu(y, inplace=True)
         return y.view(*lead, -1)
 
 
@@ -93,16 +104,23 @@ class PNConv(nn.Module):
 
     def forward(self, x, nb):
         """x: (n, c_in) rows that nb.idx points into, or None for the offsets-only first layer."""
-        w_offset = self.first.weight[:, :3]
+        weight, bias = self.first.weight, self.first.bias
+        if not self.training:
+            weight, bias = fold_batchnorm(weight, bias, self.bn1)
+        w_offset = weight[:, :3]
         if x is None:
-            h = F.linear(nb.offset, w_offset, self.first.bias)
+            h = F.linear(nb.offset, w_offset, bias)
         else:
-            g = F.linear(x, self.first.weight[:, 3:], self.first.bias)
+            g = F.linear(x, weight[:, 3:], bias)
             h = ops.gather_offset_linear(g, nb.idx, nb.offset.to(g.dtype), w_offset.to(g.dtype))
         m, k, c = h.shape
-        h = F.relu(self.bn1(h.reshape(m * k, c)))
-        h = F.relu(self.bn2(self.second(h)))
-        return h.view(m, k, c).amax(1)
+        h = h.reshape(m * k, c)
+        if self.training:
+            h = self.bn2(self.second(F.relu(self.bn1(h), inplace=True)))
+        else:
+            h = F.linear(F.relu(h, inplace=True), *fold_batchnorm(self.second.weight, self.second.bias, self.bn2))
+        # max_j relu(h_j) = relu(max_j h_j): the last ReLU runs on k times fewer values.
+        return F.relu(h.view(m, k, c).amax(1))
 
 
 class ResidualBlock(nn.Module):
