@@ -25,7 +25,7 @@ step_tests() {
   (cd tests && python -m pytest -q -rs -p no:cacheprovider "${TEST_FILES[@]}" 2>&1 | tail -40)
 }
 step_memcheck() {
-  (cd tests && timeout 200 compute-sanitizer --tool memcheck --error-exitcode 9 python -m pytest -q -x -p no:cacheprovider \
+  (cd tests && timeout ${MEMCHECK_SECONDS:-150} compute-sanitizer --tool memcheck --error-exitcode 9 python -m pytest -q -x -p no:cacheprovider \
      -k "cuda" test_ops_fps.py test_ops_knn.py test_ops_interpolate.py test_ops_aggregate.py 2>&1 \
      | tail -15)
 }
@@ -48,7 +48,12 @@ step_train() {
   cp "$run/log.jsonl" "$OUT/${RUN:-d512}_log.jsonl"
   mkdir -p "$OUT/${RUN:-d512}_last" && cp "$run"/checkpoints/last/* "$OUT/${RUN:-d512}_last/"
 }
-step_bench-infer() { python benchmarks/bench_inference.py --device cuda --json "$OUT/bench_inference.json"; }
+step_bench-infer() {
+  python benchmarks/bench_inference.py --device cuda --d-fused 256 512 1024 --backends native --repeats 5 \
+    --no-accuracy ${WEIGHTS_ARG:-} --json "$OUT/bench_inference.json"
+  python benchmarks/bench_inference.py --device cuda --d-fused 256 --precisions fp32 --backends native reference \
+    --warmup 1 --repeats 2 --reference-repeats 1 --no-accuracy --json "$OUT/bench_inference_reference.json"
+}
 
 TEST_FILES=(${TEST_FILES:-test_ops_fps.py test_ops_knn.py test_ops_interpolate.py test_ops_aggregate.py test_compat_pointops.py test_model.py test_inference.py})
 for s in "$@"; do log "step $s"; "step_$s"; done 2>&1 | tee -a "$OUT/run.log"
