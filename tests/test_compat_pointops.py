@@ -31,8 +31,8 @@ def _knn_plain(k, xyz, new_xyz, offset, new_offset):
         d = torch.cdist(new_xyz[q0:q1].double(), xyz[r0:r1].double())
         val, order = d.sort(dim=1, stable=True)
         fill = max(0, k - (r1 - r0))
-        idx.append(torch.cat([order[:, :k] + r0, torch.full((q1 - q0, fill), r0)], 1))
-        dist.append(torch.cat([val[:, :k], torch.full((q1 - q0, fill), 1e5, dtype=torch.float64)], 1))
+        idx.append(torch.cat([order[:, :k] + r0, torch.full((q1 - q0, fill), r0, device=order.device)], 1))
+        dist.append(torch.cat([val[:, :k], torch.full((q1 - q0, fill), 1e5, dtype=torch.float64, device=val.device)], 1))
     return torch.cat(idx), torch.cat(dist)
 
 
