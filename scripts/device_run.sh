@@ -44,7 +44,7 @@ step_train() {
   [ -f "$run/checkpoints/last/index.json" ] && resume=--resume
   wait  # for a background suite step
   python -m msecnet.cli train data_cache/suite --out "$run" $resume --d-fused "${D_FUSED:-512}" ${TRAIN_ARGS:-} \
-    --precision "${PRECISION:-tf32}" --device cuda:0 --time-limit "${TRAIN_MINUTES:-6}" --checkpoint-minutes 3
+    --precision "${PRECISION:-tf32}" --device cuda --time-limit "${TRAIN_MINUTES:-6}" --checkpoint-minutes 3
   cp "$run/log.jsonl" "$OUT/${RUN:-d512}_log.jsonl"
   mkdir -p "$OUT/${RUN:-d512}_last" && cp "$run"/checkpoints/last/* "$OUT/${RUN:-d512}_last/"
 }

@@ -175,6 +175,8 @@ class Trainer:
         if device.type == "cuda":
             if not torch.cuda.is_available():
                 raise RuntimeError("--device cuda was asked for but this torch sees no GPU; pass --device cpu")
+            if device.index is None:  # "cuda" means the current GPU; set_device needs an index
+                device = torch.device("cuda", torch.cuda.current_device())
             torch.cuda.set_device(device)
         return device
 
