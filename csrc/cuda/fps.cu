@@ -9,9 +9,10 @@
 // reduction done redundantly by every warp, so the next round can start without another barrier.
 // Distances use __fmul_rn/__fadd_rn in the CPU kernel's order, so both pick identical indices.
 //
-// No host sync: segment sizes and sample counts are read on the device. A segment whose request
-// cannot be met (more samples than points, start outside it) gets -1 rows, as do rows past
-// sample_offsets[-1] when total_samples is larger; the Python wrapper rejects such input first.
+// No host sync: segment sizes and sample counts are read on the device, where nothing validates
+// them (the Python wrapper checks values of CPU tensors only). A segment whose request cannot be met
+// (more samples than points, start outside it, offsets outside the tensors) gets -1 rows, as do
+// rows past sample_offsets[-1] when total_samples is larger; no access leaves points or out.
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
 #include <c10/cuda/CUDAException.h>
@@ -51,7 +52,7 @@ __device__ __forceinline__ void warp_argmax(acc_t& d, int& i) {
 
 template <typename scalar_t, typename acc_t, int THREADS, int PPT>
 __global__ void __launch_bounds__(THREADS)
-    fps_kernel(const scalar_t* __restrict__ points, const int32_t* __restrict__ offsets,
+    fps_kernel(const scalar_t* __restrict__ points, int64_t num_points, const int32_t* __restrict__ offsets,
                const int32_t* __restrict__ sample_offsets, int64_t num_segments, int64_t total_samples,
                int start, acc_t* __restrict__ scratch, int64_t* __restrict__ out) {
   constexpr int CAP = THREADS * PPT;
@@ -65,21 +66,23 @@ __global__ void __launch_bounds__(THREADS)
 
   const int64_t s = blockIdx.x;
   const int tid = threadIdx.x, lane = tid % 32, warp = tid / 32;
-  const int64_t begin = segment_begin(offsets, s), sbegin = segment_begin(sample_offsets, s);
-  const int n = static_cast<int>(offsets[s] - begin);
-  const int count = static_cast<int>(sample_offsets[s] - sbegin);
-  const int64_t room = total_samples - sbegin;
-  const int64_t rows = count < room ? count : (room > 0 ? room : 0);  // rows we may write
-  int64_t* seg_out = out + sbegin;
+  // Every offset is an int32, so int holds all of these (total_samples is clipped to send first).
+  const int begin = static_cast<int>(segment_begin(offsets, s)), end = offsets[s];
+  const int sbegin = static_cast<int>(segment_begin(sample_offsets, s)), send = sample_offsets[s];
   if (s == num_segments - 1)
-    for (int64_t r = sample_offsets[s] + tid; r < total_samples; r += THREADS) out[r] = -1;
-  if (rows <= 0) return;
-  if (count > n || start >= n) {
-    for (int64_t r = tid; r < rows; r += THREADS) seg_out[r] = -1;
+    for (int64_t r = static_cast<int64_t>(send > 0 ? send : 0) + tid; r < total_samples; r += THREADS) out[r] = -1;
+  // The rows of out this segment owns, clipped to out.
+  const int lo = sbegin > 0 ? sbegin : 0, hi = send < total_samples ? send : static_cast<int>(total_samples);
+  if (hi <= lo) return;
+  const int rows = hi - lo;
+  int64_t* seg_out = out + lo;
+  if (sbegin < 0 || begin < 0 || end > num_points || send - sbegin > end - begin || start >= end - begin) {
+    for (int r = tid; r < rows; r += THREADS) seg_out[r] = -1;
     return;
   }
+  const int n = end - begin;
 
-  const scalar_t* p = points + 3 * begin;
+  const scalar_t* p = points + 3 * static_cast<int64_t>(begin);
   acc_t* tail_dist = scratch + begin;  // rows >= CAP
   acc_t x[PPT], y[PPT], z[PPT], d[PPT];
 #pragma unroll
@@ -142,11 +145,12 @@ void launch(const at::Tensor& points, const at::Tensor& offsets, const at::Tenso
             int64_t total_samples, int64_t start, at::Tensor& scratch, at::Tensor& out, cudaStream_t stream) {
   auto kernel = fps_kernel<scalar_t, acc_t, THREADS, PPT>;
   const size_t smem = 3 * sizeof(acc_t) * THREADS * PPT;
-  if (smem > 48 * 1024)
-    C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(smem)));
+  // Set on every launch, not only above 48 KB: the default limit is 48 KB minus the kernel's static
+  // shared memory (red_d, red_i), so the exactly-48 KB configs would fail without it.
+  C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(smem)));
   kernel<<<offsets.numel(), THREADS, smem, stream>>>(
-      points.data_ptr<scalar_t>(), offsets.data_ptr<int32_t>(), sample_offsets.data_ptr<int32_t>(), offsets.numel(),
-      total_samples, static_cast<int>(start), scratch.data_ptr<acc_t>(), out.data_ptr<int64_t>());
+      points.data_ptr<scalar_t>(), points.size(0), offsets.data_ptr<int32_t>(), sample_offsets.data_ptr<int32_t>(),
+      offsets.numel(), total_samples, static_cast<int>(start), scratch.data_ptr<acc_t>(), out.data_ptr<int64_t>());
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
@@ -202,7 +206,8 @@ at::Tensor fps_cuda(const at::Tensor& points, const at::Tensor& offsets, const a
   MSECNET_CHECK(start >= 0 && start <= INT_MAX, "start must be a non-negative local index, got ", start);
   MSECNET_CHECK(total_samples >= 0, "total_samples must be non-negative, got ", total_samples);
   MSECNET_CHECK(offsets.numel() > 0 || total_samples == 0, "total_samples = ", total_samples, " but there are no segments");
-  MSECNET_CHECK(points.size(0) <= INT_MAX, "fps takes at most 2^31 - 1 points, got ", points.size(0));
+  // Local offsets 3 * i are int in the kernel.
+  MSECNET_CHECK(points.size(0) <= INT_MAX / 3, "fps takes at most ", INT_MAX / 3, " points, got ", points.size(0));
   c10::cuda::CUDAGuard guard(points.device());
   at::Tensor out = at::empty({total_samples}, offsets.options().dtype(at::kLong));
   if (total_samples == 0) return out;
