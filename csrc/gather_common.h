@@ -108,4 +108,12 @@ inline void check_offset_linear(const at::Tensor& idx, const at::Tensor& offset,
   check_like(weight, "weight", like, "g");
 }
 
+inline void check_offset_linear_backward(const at::Tensor& grad_out, const at::Tensor& idx, const at::Tensor& offset,
+                                         const at::Tensor& weight, int64_t num_rows) {
+  MSECNET_CHECK(num_rows >= 0, "num_rows must be non-negative, got ", num_rows);
+  MSECNET_CHECK(grad_out.dim() == 3, "grad_out must have shape (m, k, C), got ", grad_out.sizes());
+  check_offset_linear(idx, offset, weight, grad_out.size(2), grad_out);
+  check_grad(grad_out, {idx.size(0), idx.size(1), weight.size(0)}, offset);
+}
+
 }  // namespace msecnet

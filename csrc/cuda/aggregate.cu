@@ -361,10 +361,7 @@ at::Tensor gather_offset_linear_cuda(const at::Tensor& g, const at::Tensor& idx,
 std::tuple<at::Tensor, at::Tensor, at::Tensor> gather_offset_linear_backward_cuda(
     const at::Tensor& grad_out, const at::Tensor& idx, const at::Tensor& offset, const at::Tensor& weight,
     int64_t num_rows) {
-  MSECNET_CHECK(num_rows >= 0, "num_rows must be non-negative, got ", num_rows);
-  MSECNET_CHECK(grad_out.dim() == 3, "grad_out must have shape (m, k, C), got ", grad_out.sizes());
-  check_offset_linear(idx, offset, weight, grad_out.size(2), grad_out);
-  check_grad(grad_out, {idx.size(0), idx.size(1), weight.size(0)}, offset);
+  check_offset_linear_backward(grad_out, idx, offset, weight, num_rows);
   const c10::cuda::CUDAGuard guard(grad_out.device());
   const int64_t k = idx.size(1), C = weight.size(0), slots = idx.numel();
   at::Tensor grad_g = at::zeros({num_rows, C}, grad_out.options());
