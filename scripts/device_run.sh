@@ -22,7 +22,9 @@ step_build() {
   python -c "import msecnet.ops as o; assert o.has_cuda_kernels(), 'no CUDA kernels in the build'"
 }
 step_tests() {
-  (cd tests && python -m pytest -q -rs -p no:cacheprovider "${TEST_FILES[@]}" 2>&1 | tail -40)
+  # The full log goes to $OUT: the reply keeps only the tail.
+  (cd tests && python -m pytest -q -rfEs -p no:cacheprovider "${TEST_FILES[@]}" > "$OUT/tests.log" 2>&1; \
+   grep -E "^(FAILED|ERROR)|passed|failed" "$OUT/tests.log" | tail -30)
 }
 step_memcheck() {
   (cd tests && timeout ${MEMCHECK_SECONDS:-150} compute-sanitizer --tool memcheck --error-exitcode 9 python -m pytest -q -x -p no:cacheprovider \
@@ -55,6 +57,6 @@ step_bench-infer() {
     --warmup 1 --repeats 2 --reference-repeats 1 --no-accuracy --json "$OUT/bench_inference_reference.json"
 }
 
-TEST_FILES=(${TEST_FILES:-test_ops_fps.py test_ops_knn.py test_ops_interpolate.py test_ops_aggregate.py test_compat_pointops.py test_model.py test_inference.py})
+TEST_FILES=(${TEST_FILES:-test_ops_fps.py test_ops_knn.py test_ops_interpolate.py test_ops_aggregate.py test_compat_pointops.py test_model.py test_inference.py test_baselines.py})
 for s in "$@"; do log "step $s"; "step_$s"; done 2>&1 | tee -a "$OUT/run.log"
 log done
