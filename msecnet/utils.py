@@ -12,6 +12,18 @@ def file_sha256(path):
     return h.hexdigest()
 
 
+def pyplot():
+    """matplotlib.pyplot on the Agg backend, imported on first use."""
+    try:
+        import matplotlib
+    except ImportError as exc:
+        raise RuntimeError("rendering needs matplotlib: install it with `pip install msecnet[viz]` "
+                           f"(import failed: {exc})") from exc
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
 def progress(iterable=None, total=None, desc=None, disable=None, unit="it"):
     """A tqdm progress bar when tqdm is installed (`pip install msecnet[progress]`), otherwise the
     iterable unchanged. Bars show only on a terminal unless `disable=False` is passed."""

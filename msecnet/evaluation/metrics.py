@@ -17,12 +17,14 @@ def _unit(v, name):
     return v / length[:, None]
 
 
-def angle_errors(pred, gt):
-    """Degrees between predicted and true normals, unoriented: arccos(clip(|n . n_hat|, 0, 1))."""
+def angle_errors(pred, gt, oriented=False):
+    """Degrees between predicted and true normals: unoriented, arccos(clip(|n . n_hat|, 0, 1)), as
+    the field scores normals; with `oriented=True` a flipped sign counts as a 180-degree error."""
     pred, gt = _unit(pred, "predicted normals"), _unit(gt, "ground-truth normals")
     if pred.shape != gt.shape:
         raise ValueError(f"predicted normals {pred.shape} and ground truth {gt.shape} differ in shape")
-    return np.degrees(np.arccos(np.clip(np.abs((pred * gt).sum(1)), 0.0, 1.0)))
+    cos = (pred * gt).sum(1)
+    return np.degrees(np.arccos(np.clip(cos if oriented else np.abs(cos), -1.0, 1.0)))
 
 
 def rmse(errors):

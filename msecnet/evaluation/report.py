@@ -6,6 +6,7 @@ import os
 import numpy as np
 
 from .. import io
+from ..utils import pyplot
 from . import PROTOCOL_LISTS, metrics
 
 
@@ -83,23 +84,13 @@ def write_errors(path, per_point, overwrite=True):
 
 
 # --------------------------------------------------------------------------------------- pictures
-def _pyplot():
-    try:
-        import matplotlib
-    except ImportError:
-        raise RuntimeError("pictures need matplotlib: `pip install msecnet[viz]` (or pass --no-figures)") from None
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    return plt
-
-
 def _save(fig, path):
     io.atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=110, bbox_inches="tight"), overwrite=True)
 
 
 def plot_pgp_curves(path, results, per_point):
     """PGP curve (share of points under each angle, 0-90 degrees) per list."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 4.2))
     for name, entry in results["lists"].items():
         if not entry["clouds"]:
@@ -121,7 +112,7 @@ def plot_pgp_curves(path, results, per_point):
 def render_errors(path, name, points, errors, rmse, max_angle=60.0):
     """Evaluation points seen along the cloud's smallest principal axis, coloured by angle error
     (the kind of picture in MSECNet's Fig. 5); far points are drawn first so near ones stay visible."""
-    plt = _pyplot()
+    plt = pyplot()
     pts = np.asarray(points, dtype=np.float64)
     centred = pts - pts.mean(0)
     axes = np.linalg.svd(centred, full_matrices=False)[2]

@@ -5,6 +5,8 @@ show through); huge inputs are subsampled (clouds) or vertex-clustered (meshes) 
 within seconds."""
 import numpy as np
 
+from ..evaluation.metrics import angle_errors
+from ..utils import pyplot
 from .orient import _as_numpy
 
 # (elevation, azimuth) in degrees: two opposite sides, so that no part of a closed shape is hidden.
@@ -15,31 +17,10 @@ _UP = {"z": np.eye(3), "y": np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]]),
        "x": np.array([[0, 0, -1.0], [0, 1.0, 0], [1.0, 0, 0]])}
 
 
-def pyplot():
-    """matplotlib.pyplot on the Agg backend, imported on first use."""
-    try:
-        import matplotlib
-    except ImportError as exc:
-        raise RuntimeError("rendering needs matplotlib: install it with `pip install msecnet[viz]` "
-                           f"(import failed: {exc})") from exc
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    return plt
-
-
 def normal_colors(normals):
     """RGB in [0, 1] from unit normals: (n + 1) / 2, the usual normal-map colouring."""
     unit = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
     return np.clip((unit + 1.0) / 2.0, 0.0, 1.0)
-
-
-def angle_errors(normals, reference, oriented=False):
-    """Per-point angle in degrees between `normals` and `reference`; unoriented (sign ignored, as
-    normal estimation is scored) unless `oriented=True`."""
-    a = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-    b = reference / np.maximum(np.linalg.norm(reference, axis=1, keepdims=True), 1e-12)
-    cos = np.einsum("ij,ij->i", a, b)
-    return np.degrees(np.arccos(np.clip(cos if oriented else np.abs(cos), -1.0, 1.0)))
 
 
 def render_normals(path, points, normals, title=None, up="y", views=DEFAULT_VIEWS, max_points=300_000, seed=0):
