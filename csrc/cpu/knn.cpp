@@ -96,7 +96,7 @@ struct Grid {
         lo[a] = std::min(lo[a], (float)ref[3 * p + a]);
         hi[a] = std::max(hi[a], (float)ref[3 * p + a]);
       }
-    shape = knn_grid::make_shape(lo, hi, n, k);
+    shape = knn_grid::make_shape(lo, hi, n, knn_grid::points_per_cell_cpu(k));
     const int64_t cells = (int64_t)shape.dims[0] * shape.dims[1] * shape.dims[2];
     std::vector<int64_t> cell(n);
     cell_start.assign(cells + 1, 0);

@@ -14,17 +14,19 @@
 namespace msecnet {
 namespace knn_grid {
 
-// Points per cell the grid aims at: small k wants small cells (tight pruning), large k fewer,
-// fuller cells (fewer cells visited per query).
-C10_HOST_DEVICE inline int64_t points_per_cell(int64_t k) {
-  const int64_t p = k / 5;
-  return p < 3 ? 3 : (p > 64 ? 64 : p);
-}
+// Points per cell the grid aims at, by backend: small k wants small cells (tight pruning), large k
+// fewer, fuller cells (fewer cells visited per query). On the CPU about k per cell measured fastest
+// (benchmarks/bench_ops.py, 2026-12-13: kNN k=16 on 128 x 700 points 76 ms against 107 ms at k/5;
+// real patches are surfaces, so most cells of a finer grid are empty). The CUDA kernels keep k/5,
+// the value their GPU run was tested with.
+C10_HOST_DEVICE inline int64_t clamp_cell_size(int64_t p) { return p < 3 ? 3 : (p > 64 ? 64 : p); }
+C10_HOST_DEVICE inline int64_t points_per_cell_cpu(int64_t k) { return clamp_cell_size(k); }
+C10_HOST_DEVICE inline int64_t points_per_cell_cuda(int64_t k) { return clamp_cell_size(k / 5); }
 
-// Upper bound on the cell count of a segment of n points; callers allocate this many (the CUDA
-// build knows it on the host before the bounding box exists).
-C10_HOST_DEVICE inline int64_t max_cells(int64_t n, int64_t k) {
-  return 2 * (n / points_per_cell(k)) + 8;
+// Upper bound on the cell count of a segment of n points at `ppc` points per cell; callers
+// allocate this many (the CUDA build knows it on the host before the bounding box exists).
+C10_HOST_DEVICE inline int64_t max_cells(int64_t n, int64_t ppc) {
+  return 2 * (n / ppc) + 8;
 }
 
 struct Shape {
@@ -33,13 +35,13 @@ struct Shape {
   int32_t dims[3];
 };
 
-// Cell edge and counts for a bounding box [lo, hi]: about n / points_per_cell(k) cells, never more
-// than max_cells(n, k). Flat axes (a plane, a line, one repeated point) get a single cell, so the
+// Cell edge and counts for a bounding box [lo, hi]: about n / ppc cells, never more than
+// max_cells(n, ppc). Flat axes (a plane, a line, one repeated point) get a single cell, so the
 // budget goes to the axes that have extent.
-C10_HOST_DEVICE inline Shape make_shape(const float lo[3], const float hi[3], int64_t n, int64_t k) {
+C10_HOST_DEVICE inline Shape make_shape(const float lo[3], const float hi[3], int64_t n, int64_t ppc) {
   Shape s;
-  const double target = (double)(n / points_per_cell(k) > 1 ? n / points_per_cell(k) : 1);
-  const double cap = (double)max_cells(n, k);
+  const double target = (double)(n / ppc > 1 ? n / ppc : 1);
+  const double cap = (double)max_cells(n, ppc);
   double ext[3], h = 0.0;
   for (int a = 0; a < 3; ++a) ext[a] = (double)hi[a] - (double)lo[a];
   // Axes shorter than the cell edge count as flat; recompute the edge over the rest (<= 3 rounds).

@@ -158,7 +158,7 @@ __global__ void __launch_bounds__(256) grid_shape(const scalar_t* __restrict__ r
   }
   if (threadIdx.x == 0) {
     const float bl[3] = {lo[0][0], lo[1][0], lo[2][0]}, bh[3] = {hi[0][0], hi[1][0], hi[2][0]};
-    shapes[blockIdx.x] = knn_grid::make_shape(bl, bh, (int64_t)g.r1 - g.r0, k);
+    shapes[blockIdx.x] = knn_grid::make_shape(bl, bh, (int64_t)g.r1 - g.r0, knn_grid::points_per_cell_cuda(k));
   }
 }
 
@@ -505,7 +505,7 @@ std::tuple<at::Tensor, at::Tensor> knn_cuda(const at::Tensor& query, const at::T
     } else {
       add_tiles(gridq, q0, q1, (int32_t)segs.size(), 0, per_tile);
       segs.push_back({(int32_t)r0, (int32_t)r1, (int32_t)cells, 0});
-      cells += knn_grid::max_cells(r1 - r0, k) + 1;
+      cells += knn_grid::max_cells(r1 - r0, knn_grid::points_per_cell_cuda(k)) + 1;
     }
   }
   MSECNET_CHECK(prev_q == m, "query_offsets must end at the number of query rows (", m, "), got ", prev_q);
