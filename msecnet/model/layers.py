@@ -44,8 +44,7 @@ def knn_rows(query_xyz, ref_xyz, k):
     """k nearest reference points (self included) of every query point as global rows (B*M, k').
     k' = min(k, N): a cloud smaller than k contributes all its points, so no slot is ever empty."""
     k = min(k, ref_xyz.shape[1])
-    idx, dist2 = ops.knn_dense(query_xyz, ref_xyz, k)
-    return _global_rows(idx, ref_xyz.shape[1]), dist2
+    return ops.knn_dense_rows(query_xyz, ref_xyz, k)
 
 
 def neighbourhood(query_xyz, ref_xyz, rows):
@@ -57,7 +56,7 @@ def neighbourhood(query_xyz, ref_xyz, rows):
 
 def interpolation(query_xyz, ref_xyz, k=3):
     rows, dist2 = knn_rows(query_xyz, ref_xyz, k)
-    return Interpolation(rows, ops.inverse_distance_weights(dist2).reshape(rows.shape))
+    return Interpolation(rows, ops.inverse_distance_weights(dist2))
 
 
 def fold_batchnorm(weight, bias, bn):

@@ -8,7 +8,7 @@ import torch
 
 from . import _backend, _checks
 from ._lib import ops, register_autograd, register_fake
-from .neighbors import knn, knn_dense
+from .neighbors import knn, knn_dense_rows
 
 EPS = 1e-8
 
@@ -49,12 +49,8 @@ def interpolate(feat, idx, weight):
 def three_nn_interpolate(query_xyz, ref_xyz, feat, k=3):
     """Carry dense features feat (B, N, C) at ref_xyz (B, N, 3) onto query_xyz (B, M, 3)."""
     batch, m, _ = query_xyz.shape
-    n = ref_xyz.shape[1]
-    idx, dist2 = knn_dense(query_xyz, ref_xyz, k)
-    weight = inverse_distance_weights(dist2).to(feat.dtype)
-    base = torch.arange(batch, device=idx.device).view(batch, 1, 1) * n
-    gidx = torch.where(idx >= 0, idx + base, idx).view(batch * m, k)
-    out = interpolate(feat.reshape(batch * n, -1), gidx, weight.view(batch * m, k))
+    rows, dist2 = knn_dense_rows(query_xyz, ref_xyz, k)
+    out = interpolate(feat.reshape(batch * ref_xyz.shape[1], -1), rows, inverse_distance_weights(dist2).to(feat.dtype))
     return out.view(batch, m, -1)
 
 

@@ -62,9 +62,10 @@ def _check_knn_inputs(query, query_offsets, ref, ref_offsets):
         raise ValueError(f"query_offsets has {query_offsets.numel()} segments, ref_offsets {ref_offsets.numel()}")
 
 
-def knn_dense(query, ref, k):
-    """kNN on dense batches query (B, M, 3), ref (B, N, 3): returns (idx (B, M, k) int64 local to
-    each cloud, -1 past a short cloud; dist2 (B, M, k))."""
+def knn_dense_rows(query, ref, k):
+    """kNN on dense batches query (B, M, 3), ref (B, N, 3) as packed rows: (idx (B*M, k) int64 rows
+    of ref.reshape(-1, 3), -1 past a short cloud; dist2 (B*M, k)). What gathers from flattened
+    features want, without a round trip through local indices."""
     if not torch.compiler.is_compiling():
         _checks.check_points("query", query, dims=3)
         _checks.check_points("ref", ref, dims=3)
@@ -72,8 +73,15 @@ def knn_dense(query, ref, k):
         raise ValueError(f"query has batch {query.shape[0]} but ref has batch {ref.shape[0]}")
     batch, m, _ = query.shape
     n = ref.shape[1]
-    idx, dist = knn(query.reshape(-1, 3), _checks.dense_offsets(batch, m, query.device),
-                    ref.reshape(-1, 3), _checks.dense_offsets(batch, n, ref.device), k)
+    return knn(query.reshape(-1, 3), _checks.dense_offsets(batch, m, query.device),
+               ref.reshape(-1, 3), _checks.dense_offsets(batch, n, ref.device), k)
+
+
+def knn_dense(query, ref, k):
+    """kNN on dense batches query (B, M, 3), ref (B, N, 3): returns (idx (B, M, k) int64 local to
+    each cloud, -1 past a short cloud; dist2 (B, M, k))."""
+    idx, dist = knn_dense_rows(query, ref, k)
+    batch, m, n = query.shape[0], query.shape[1], ref.shape[1]
     idx = idx.view(batch, m, k)
     base = torch.arange(batch, device=idx.device).view(batch, 1, 1) * n
     return torch.where(idx >= 0, idx - base, idx), dist.view(batch, m, k)
