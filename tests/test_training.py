@@ -232,3 +232,21 @@ def test_ddp_two_gloo_processes_keep_identical_weights(data_dir, tmp_path):
             assert torch.equal(value, saved[name]), name
     index = ckpt.read_index(os.path.join(config.out, "checkpoints", "last"))
     assert index["step"] == 2 and index["meta"]["train_config"]["batch_size"] == 4
+
+
+def test_cli_model_options_train_the_backbone_only_ablation(data_dir, tmp_path):
+    from msecnet.cli import main
+    from msecnet.training.commands import parse_model_options
+
+    assert parse_model_options(["msec_stream=false", "num_scales=2"]) == {"msec_stream": False, "num_scales": 2}
+    for bad, message in (("msec_stream=maybe", "true or false"), ("width=3", "KEY=VALUE"),
+                         ("num_scales=two", "takes a int"), ("num_scales=7", "num_scales must be")):
+        with pytest.raises(ValueError, match=message):
+            parse_model_options([bad])
+    run = str(tmp_path / "ablation")
+    assert main(["train", data_dir, "--out", run, "--device", "cpu", "--backend", _backend(), "--epochs", "1",
+                 "--batch-size", "4", "--d-fused", "32", "--patch-size", str(PATCH), "--centers-per-epoch", "4",
+                 "--val-patches", "4", "--model-option", "msec_stream=false"]) == 0
+    state = ckpt.load_checkpoint(os.path.join(run, "checkpoints", "last"))
+    assert state["model_config"]["msec_stream"] is False
+    assert {k.split(".")[0] for k in state["model"]} == {"encoder", "decoder", "head"}   # no MSEC stream

@@ -3,6 +3,7 @@ import dataclasses
 import json
 import os
 
+from ..model import MSECNetConfig
 from . import checkpoint as ckpt
 from .dataset import TRAIN_LIST, VAL_LIST
 from .trainer import PRECISIONS, TrainConfig, train
@@ -47,6 +48,9 @@ def add_commands(subparsers):
                                                                       "pure-PyTorch references")
     p.add_argument("--seed", type=int, help="seed of the centres, the initial weights and dropout (default 0)")
     p.add_argument("--log-every", type=int, help="steps between log lines (default 25)")
+    p.add_argument("--model-option", action="append", metavar="KEY=VALUE",
+                   help="an MSECNetConfig field for ablations, repeatable (e.g. msec_stream=false for the "
+                        "backbone-only model, backbone=dgcnn, num_scales=2); a resumed run keeps its own")
     p.set_defaults(func=_train)
 
     e = subparsers.add_parser(
@@ -69,6 +73,8 @@ def _train(args):
         # budget options belong to one invocation: never inherit them from the checkpoint
         base.update(max_steps=None, time_limit=None)
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    if args.model_option:
+        given["model_options"] = dict(base.get("model_options", {}), **parse_model_options(args.model_option))
     config = TrainConfig(**{k: v for k, v in base.items() if k in fields} | given | {"data_dir": args.data_dir,
                                                                                     "out": args.out})
     summary = train(config, resume=args.resume)
@@ -76,6 +82,29 @@ def _train(args):
         print(json.dumps({k: summary[k] for k in ("reason", "step", "epoch", "total_steps", "train_loss",
                                                   "val_loss", "val_rmse_deg")}))
     return 0
+
+
+def parse_model_options(items):
+    """["msec_stream=false", "num_scales=2"] -> {"msec_stream": False, "num_scales": 2}, typed by MSECNetConfig."""
+    types = {f.name: type(f.default) for f in dataclasses.fields(MSECNetConfig) if f.name != "d_fused"}
+    options = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in types:
+            raise ValueError(f"--model-option {item!r}: expected KEY=VALUE with KEY one of {sorted(types)} "
+                             f"(d_fused has its own option --d-fused)")
+        kind = types[key]
+        if kind is bool:
+            if value.lower() not in ("true", "false", "1", "0", "yes", "no"):
+                raise ValueError(f"--model-option {item!r}: {key} takes true or false")
+            options[key] = value.lower() in ("true", "1", "yes")
+        else:
+            try:
+                options[key] = kind(value)
+            except ValueError:
+                raise ValueError(f"--model-option {item!r}: {key} takes a {kind.__name__}") from None
+    MSECNetConfig(**options)  # refuse an invalid combination now, not after the data has loaded
+    return options
 
 
 def _export(args):
