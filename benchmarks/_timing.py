@@ -32,3 +32,19 @@ def time_call(fn, device="cpu", repeats=5, warmup=1, budget_s=None):
         if budget_s is not None and spent >= budget_s:
             break
     return statistics.median(times)
+
+
+def profile_table(fn, device="cpu", steps=3, row_limit=30):
+    """torch.profiler table of `steps` calls of `fn` (after one warm-up), by self time on the device:
+    where the time of a benchmarked configuration goes, kernel by kernel."""
+    from torch.profiler import ProfilerActivity, profile
+    cuda = torch.device(device).type == "cuda"
+    fn()
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+    with profile(activities=activities) as prof:
+        for _ in range(steps):
+            fn()
+        if cuda:
+            torch.cuda.synchronize()
+    sort_by = "self_cuda_time_total" if cuda else "self_cpu_time_total"
+    return f"{steps} calls\n" + prof.key_averages().table(sort_by=sort_by, row_limit=row_limit, max_name_column_width=70)

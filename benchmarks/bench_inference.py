@@ -25,6 +25,9 @@ import time
 import numpy as np
 import torch
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _timing import profile_table  # noqa: E402
+
 from msecnet import io, ops
 from msecnet.inference import PRECISIONS, estimate_normals
 from msecnet.model import MSECNet
@@ -159,6 +162,7 @@ def main(argv=None):
     parser.add_argument("--accuracy-d-fused", type=int, default=1024, help="random model width when no weights ship")
     parser.add_argument("--no-accuracy", action="store_true", help="skip the accuracy cost of the precisions")
     parser.add_argument("--json", default=os.path.join(ROOT, "benchmarks", "results", "bench_inference.json"))
+    parser.add_argument("--profile", metavar="FILE", help="write a kernel-by-kernel profile of the first native run")
     args = parser.parse_args(argv)
 
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -185,6 +189,12 @@ def main(argv=None):
         for precision in precisions:
             for backend in backends:
                 repeats = args.repeats if backend == "native" else args.reference_repeats
+                if args.profile and backend == "native" and not os.path.exists(args.profile):
+                    with open(args.profile, "w") as f:
+                        f.write(f"estimate_normals d_fused={d} {precision}, {len(points)} points\n")
+                        f.write(profile_table(lambda: estimate_normals(points, model=model, device=device,
+                                                                         precision=precision, progress=False,
+                                                                         batch_size=args.batch_size), device))
                 with ops.use_backend(backend):
                     total, stages, _ = time_config(points, model, device, precision, args.batch_size,
                                                    min(args.warmup, repeats), repeats)
