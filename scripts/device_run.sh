@@ -11,6 +11,8 @@ mkdir -p "$OUT" "$LOGS"
 export TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0} CUDA_HOME=${CUDA_HOME:-/usr/local/cuda}
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD MSECNET_SHARED=$PWD/.carry/shared
 log() { echo "== $(date +%T) $*"; }
+# What travels in .carry/ is xz-compressed (the working tree that travels is limited to 64 MiB).
+for a in .carry/*.tar.xz; do [ -f "$a" ] && tar xJf "$a" -C .carry; done
 
 step_build() {
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
