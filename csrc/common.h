@@ -13,6 +13,11 @@ inline void check_points(const at::Tensor& t, const char* name) {
   MSECNET_CHECK(t.is_contiguous(), name, " must be contiguous");
 }
 
+inline void check_batched_points(const at::Tensor& t, const char* name) {
+  MSECNET_CHECK(t.dim() == 3 && t.size(2) == 3, name, " must have shape (B, N, 3), got ", t.sizes());
+  MSECNET_CHECK(t.is_contiguous(), name, " must be contiguous");
+}
+
 inline void check_offsets(const at::Tensor& t, const char* name, const at::Tensor& like) {
   MSECNET_CHECK(t.dim() == 1 && t.scalar_type() == at::kInt, name, " must be a 1-D int32 tensor of cumulative ends");
   MSECNET_CHECK(t.device() == like.device(), name, " is on ", t.device(), " but the data is on ", like.device());

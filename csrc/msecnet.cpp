@@ -27,6 +27,9 @@ TORCH_LIBRARY(msecnet, m) {
   // ties to the lowest index. Returns (idx (m, k) int64, dist2 (m, k)); slots past a short
   // segment hold idx -1 and dist2 +inf.
   m.def("knn(Tensor query, Tensor query_offsets, Tensor ref, Tensor ref_offsets, int k) -> (Tensor, Tensor)");
+  // knn of B equal segments given as query (B, M, 3), ref (B, N, 3); idx are rows of ref.view(-1, 3),
+  // as knn would return them. Planned from the sizes alone: no device->host sync on CUDA.
+  m.def("knn_batched(Tensor query, Tensor ref, int k) -> (Tensor, Tensor)");
 
   // ---- feature gathers (csrc/{cpu,cuda}/interpolate*, aggregate*) ----
   // out[i] = sum_j weight[i, j] * feat[idx[i, j]]  (idx -1 contributes nothing)

@@ -3,7 +3,7 @@ the brute-force and grid paths, on the CPU and (where present) CUDA."""
 import pytest
 import torch
 
-from msecnet.ops import knn, knn_dense, knn_reference
+from msecnet.ops import knn, knn_dense, knn_dense_rows, knn_reference
 
 CUDA_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
 
@@ -140,6 +140,59 @@ def test_dense_api(device, seed, k):
     assert (short_idx[..., :10] >= 0).all() and (short_idx < 10).all()
 
 
+# (B, M, N): the model's shapes, a cloud shorter than k, and refs past the brute-force limit (grid).
+BATCHED_SHAPES = [(5, 175, 350), (3, 700, 700), (4, 7, 3), (2, 301, 5003)]
+
+
+@pytest.mark.parametrize("shape", BATCHED_SHAPES)
+@pytest.mark.parametrize("k", [1, 3, 9, 16, 64, 700])
+def test_batched_equals_packed(device, seed, shape, k):
+    """knn_batched (equal segments, planned from the sizes) = knn on the same rows and offsets."""
+    batch, m, n = shape
+    ref = torch.rand(batch, n, 3, device=device)
+    ref[:, n // 2:n // 2 + n // 4] = ref[:, :n // 4]  # duplicates: ties
+    query = torch.cat([ref[:, :m // 2], torch.rand(batch, m - m // 2, 3, device=device)], 1)
+    idx, dist = knn_dense_rows(query, ref, k)
+    want_idx, want_dist = assert_matches_reference(query.reshape(-1, 3), offsets_of([m] * batch, device),
+                                                   ref.reshape(-1, 3), offsets_of([n] * batch, device), k)
+    assert torch.equal(idx, want_idx) and torch.equal(dist, want_dist)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+def test_cuda_batched_is_graph_capturable(seed):
+    """No device->host sync: the call can be captured and replayed on new points."""
+    from msecnet.ops import has_cuda_kernels
+    if not has_cuda_kernels():
+        pytest.skip("this build of msecnet has no CUDA kernels")
+    for batch, m, n in ((8, 350, 700), (2, 100, 6000)):
+        query, ref = torch.rand(batch, m, 3, device="cuda"), torch.rand(batch, n, 3, device="cuda")
+        knn_dense_rows(query, ref, 16)  # warm-up outside the capture
+        torch.cuda.synchronize()
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            idx, dist = knn_dense_rows(query, ref, 16)
+        query.copy_(torch.rand_like(query))
+        ref.copy_(torch.rand_like(ref))
+        graph.replay()
+        want_idx, want_dist = knn_dense_rows(query, ref, 16)
+        assert torch.equal(idx, want_idx) and torch.equal(dist, want_dist)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+@pytest.mark.parametrize("dtype", CUDA_DTYPES)
+@pytest.mark.parametrize("k", [3, 16, 64])
+def test_cuda_batched_equals_cpu(seed, dtype, k):
+    from msecnet.ops import has_cuda_kernels
+    if not has_cuda_kernels():
+        pytest.skip("this build of msecnet has no CUDA kernels")
+    for batch, m, n in BATCHED_SHAPES:
+        ref = torch.rand(batch, n, 3).to(dtype)
+        query = torch.rand(batch, m, 3).to(dtype)
+        cpu = knn_dense_rows(query.float(), ref.float(), k)
+        cuda = knn_dense_rows(query.cuda(), ref.cuda(), k)
+        assert torch.equal(cuda[0].cpu(), cpu[0]) and torch.equal(cuda[1].cpu(), cpu[1])
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
 @pytest.mark.parametrize("dtype", CUDA_DTYPES)
 @pytest.mark.parametrize("k", [3, 9, 16, 64, 700])
@@ -185,6 +238,8 @@ def test_opcheck(device):
     query, qoff = packed_cloud([5, 2, 9], device)
     for k in (4, 40):
         torch.library.opcheck(torch.ops.msecnet.knn.default, (query, qoff, points, off, k))
+        torch.library.opcheck(torch.ops.msecnet.knn_batched.default,
+                              (torch.rand(3, 5, 3, device=device), torch.rand(3, 17, 3, device=device), k))
 
 
 def test_torch_compile_fullgraph(device):
@@ -226,6 +281,20 @@ def test_python_errors(device):
         knn(points.cpu(), offsets_of([9], "cpu"), points.cpu(), offsets_of([10], "cpu"), 3)
     with pytest.raises(ValueError, match="batch"):
         knn_dense(torch.rand(2, 5, 3, device=device), torch.rand(3, 5, 3, device=device), 2)
+
+
+def test_batched_kernel_errors(device):
+    op = torch.ops.msecnet.knn_batched
+    with pytest.raises(RuntimeError, match=r"must have shape \(B, N, 3\)"):
+        op(torch.rand(5, 3, device=device), torch.rand(2, 5, 3, device=device), 2)
+    with pytest.raises(RuntimeError, match="batch"):
+        op(torch.rand(2, 5, 3, device=device), torch.rand(3, 5, 3, device=device), 2)
+    with pytest.raises(RuntimeError, match="k must be positive"):
+        op(torch.rand(2, 5, 3, device=device), torch.rand(2, 5, 3, device=device), 0)
+    with pytest.raises(ValueError, match="k must be a positive integer"):
+        knn_dense_rows(torch.rand(2, 5, 3, device=device), torch.rand(2, 5, 3, device=device), 0)
+    with pytest.raises(TypeError, match="same dtype"):
+        knn_dense_rows(torch.rand(2, 5, 3, device=device), torch.rand(2, 5, 3, device=device).double(), 2)
 
 
 def test_kernel_errors(device):

@@ -13,8 +13,9 @@
 //    an 8-bit radix select over its candidates (the whole segment, or the grid cells within a
 //    radius that provably holds k points), writes them unsorted, and one segmented sort orders
 //    every row. No k limit; scratch is one int64 per output slot.
-// The host reads both offset arrays once (one device->host copy per call) to plan tiles and size
-// the grid; nothing else waits on the device.
+// Packed segments: the host reads both offset arrays once (one device->host copy per call) to plan
+// tiles and size the grids. Equal segments (knn_batched, the model's neighbourhoods) are planned on
+// the device from the sizes alone: no host sync, so a model forward can be captured in a CUDA graph.
 #include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAGuard.h>
 #include <c10/cuda/CUDAStream.h>
@@ -460,40 +461,25 @@ void launch_small_k(int64_t k, const scalar_t* q, const scalar_t* r, const at::T
   else launch(std::integral_constant<int, 32>());
 }
 
-std::tuple<at::Tensor, at::Tensor> knn_cuda(const at::Tensor& query, const at::Tensor& query_offsets,
-                                            const at::Tensor& ref, const at::Tensor& ref_offsets, int64_t k) {
-  check_points(query, "query");
-  check_points(ref, "ref");
-  MSECNET_CHECK(query.device() == ref.device(), "query is on ", query.device(), " but ref is on ", ref.device());
-  MSECNET_CHECK(query.scalar_type() == ref.scalar_type(), "query (", query.scalar_type(), ") and ref (",
-                ref.scalar_type(), ") must have the same dtype");
-  const auto st = query.scalar_type();
-  MSECNET_CHECK(st == at::kFloat || st == at::kHalf || st == at::kBFloat16,
-                "knn on CUDA takes float32, float16 or bfloat16 points, got ", st,
-                " (run float64 on the CPU or convert to float32)");
-  check_offsets(query_offsets, "query_offsets", query);
-  check_offsets(ref_offsets, "ref_offsets", ref);
-  MSECNET_CHECK(query_offsets.numel() == ref_offsets.numel(), "query_offsets has ", query_offsets.numel(),
-                " segments but ref_offsets has ", ref_offsets.numel());
-  MSECNET_CHECK(k > 0, "k must be positive, got ", k);
-  MSECNET_CHECK(query.size(0) < INT32_MAX && ref.size(0) < INT32_MAX, "knn takes fewer than 2^31 points");
-  const c10::cuda::CUDAGuard guard(query.device());
-  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream().stream();
+// A call's work: the tiles of queries each block takes (brute force or grid search) and the grid
+// segments (ref rows and cell range of each grid).
+struct Plan {
+  at::Tensor brute_tiles, grid_tiles, segs;
+  int64_t num_brute = 0, num_grid_tiles = 0, num_grids = 0, cells = 0, max_rows = 0;
+};
 
-  const int64_t m = query.size(0), segments = query_offsets.numel();
-  auto idx = at::full({m, k}, -1, query.options().dtype(at::kLong));
-  auto dist = at::full({m, k}, std::numeric_limits<float>::infinity(), query.options().dtype(at::kFloat));
-  if (m == 0 || ref.size(0) == 0) return {idx, dist};
-
-  // The one device->host copy: both offset arrays, to plan tiles and grids.
+// Packed segments: the host reads both offset arrays (the call's one device->host copy) and uploads
+// the tables.
+Plan plan_packed(const at::Tensor& query_offsets, const at::Tensor& ref_offsets, int64_t m, int64_t n, int64_t k) {
+  const int64_t segments = query_offsets.numel();
   const auto offsets = at::cat({query_offsets, ref_offsets}).cpu();
   const int32_t* qoff = offsets.data_ptr<int32_t>();
   const int32_t* roff = qoff + segments;
-  const bool small_k = k <= kSmallKMax;
-  const int per_tile = small_k ? kTileQueries : kWarpsPerBlock;
+  const int per_tile = k <= kSmallKMax ? kTileQueries : kWarpsPerBlock;
   std::vector<Tile> brute, gridq;
   std::vector<GridSegment> segs;
-  int64_t cells = 0, prev_q = 0, prev_r = 0;
+  Plan plan;
+  int64_t prev_q = 0, prev_r = 0;
   for (int64_t s = 0; s < segments; ++s) {
     const int64_t q0 = s ? qoff[s - 1] : 0, q1 = qoff[s], r0 = s ? roff[s - 1] : 0, r1 = roff[s];
     MSECNET_CHECK(q1 >= prev_q && r1 >= prev_r, "offsets must be non-decreasing cumulative segment ends (segment ", s, ")");
@@ -504,29 +490,74 @@ std::tuple<at::Tensor, at::Tensor> knn_cuda(const at::Tensor& query, const at::T
       add_tiles(brute, q0, q1, (int32_t)r0, (int32_t)r1, per_tile);
     } else {
       add_tiles(gridq, q0, q1, (int32_t)segs.size(), 0, per_tile);
-      segs.push_back({(int32_t)r0, (int32_t)r1, (int32_t)cells, 0});
-      cells += knn_grid::max_cells(r1 - r0, knn_grid::points_per_cell_cuda(k)) + 1;
+      segs.push_back({(int32_t)r0, (int32_t)r1, (int32_t)plan.cells, 0});
+      plan.cells += knn_grid::max_cells(r1 - r0, knn_grid::points_per_cell_cuda(k)) + 1;
+      plan.max_rows = std::max<int64_t>(plan.max_rows, r1 - r0);
     }
   }
   MSECNET_CHECK(prev_q == m, "query_offsets must end at the number of query rows (", m, "), got ", prev_q);
-  MSECNET_CHECK(prev_r == ref.size(0), "ref_offsets must end at the number of ref rows (", ref.size(0), "), got ", prev_r);
-  MSECNET_CHECK(cells < INT32_MAX, "too many grid cells");
+  MSECNET_CHECK(prev_r == n, "ref_offsets must end at the number of ref rows (", n, "), got ", prev_r);
+  MSECNET_CHECK(plan.cells < INT32_MAX, "too many grid cells");
+  const auto device = query_offsets.device();
+  plan.brute_tiles = upload(brute, device);
+  plan.grid_tiles = upload(gridq, device);
+  plan.segs = upload(segs, device);
+  plan.num_brute = (int64_t)brute.size();
+  plan.num_grid_tiles = (int64_t)gridq.size();
+  plan.num_grids = (int64_t)segs.size();
+  return plan;
+}
 
-  const auto device = query.device();
-  const auto brute_tiles = upload(brute, device);
-  const auto grid_tiles = upload(gridq, device);
-  const auto seg_table = upload(segs, device);
-  const GridSegment* seg_ptr = reinterpret_cast<const GridSegment*>(seg_table.data_ptr<int32_t>());
-  const int64_t ng = (int64_t)segs.size();
+// Equal segments (B clouds of M queries and N refs): the tables follow from the sizes, written on
+// the device, so the call never waits for the GPU (and can be captured in a CUDA graph).
+__global__ void uniform_plan(int32_t batch, int32_t m, int32_t n, int32_t tiles_per_segment, int32_t per_tile,
+                             bool grid, int32_t cells_per_grid, Tile* __restrict__ tiles,
+                             GridSegment* __restrict__ segs) {
+  const int64_t t = blockIdx.x * (int64_t)blockDim.x + threadIdx.x;
+  if (t >= (int64_t)batch * tiles_per_segment) return;
+  const int32_t s = (int32_t)(t / tiles_per_segment), j = (int32_t)(t % tiles_per_segment);
+  const int32_t q0 = s * m + j * per_tile, q1 = min(q0 + per_tile, (s + 1) * m);
+  tiles[t] = grid ? Tile{q0, q1, s, 0} : Tile{q0, q1, s * n, (s + 1) * n};
+  if (grid && j == 0) segs[s] = GridSegment{s * n, (s + 1) * n, s * cells_per_grid, 0};
+}
+
+Plan plan_uniform(int64_t batch, int64_t m, int64_t n, int64_t k, const at::Tensor& like, cudaStream_t stream) {
+  Plan plan;
+  const int per_tile = k <= kSmallKMax ? kTileQueries : kWarpsPerBlock;
+  const int64_t tiles_per_segment = (m + per_tile - 1) / per_tile, tiles = batch * tiles_per_segment;
+  const bool grid = use_grid(n, k);
+  const int64_t cells_per_grid = grid ? knn_grid::max_cells(n, knn_grid::points_per_cell_cuda(k)) + 1 : 0;
+  MSECNET_CHECK(batch * cells_per_grid < INT32_MAX, "too many grid cells");
+  const auto opts = like.options().dtype(at::kInt);
+  at::Tensor table = at::empty({tiles * 4}, opts), segs = at::empty({grid ? batch * 4 : 0}, opts);
+  if (tiles) {
+    uniform_plan<<<(unsigned)((tiles + 255) / 256), 256, 0, stream>>>(
+        (int32_t)batch, (int32_t)m, (int32_t)n, (int32_t)tiles_per_segment, per_tile, grid, (int32_t)cells_per_grid,
+        reinterpret_cast<Tile*>(table.data_ptr<int32_t>()), reinterpret_cast<GridSegment*>(segs.data_ptr<int32_t>()));
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  }
+  (grid ? plan.grid_tiles : plan.brute_tiles) = table;
+  (grid ? plan.num_grid_tiles : plan.num_brute) = tiles;
+  plan.segs = segs;
+  plan.num_grids = grid ? batch : 0;
+  plan.cells = batch * cells_per_grid;
+  plan.max_rows = grid ? n : 0;
+  return plan;
+}
+
+// Runs a plan: builds the grids it names, then searches (registers for k <= 32, radix select above).
+void run_plan(const Plan& plan, const at::Tensor& query, const at::Tensor& ref, int64_t k, at::Tensor& idx,
+              at::Tensor& dist, cudaStream_t stream) {
+  const auto st = query.scalar_type();
+  const int64_t m = query.size(0), ng = plan.num_grids;
+  const GridSegment* seg_ptr = reinterpret_cast<const GridSegment*>(plan.segs.data_ptr<int32_t>());
   at::Tensor shapes, cell_start, sorted;
   if (ng) {
-    int64_t max_rows = 0;
-    for (const auto& g : segs) max_rows = std::max<int64_t>(max_rows, g.r1 - g.r0);
     shapes = at::empty({ng * (int64_t)sizeof(knn_grid::Shape)}, query.options().dtype(at::kByte));
-    auto counter = at::zeros({cells}, query.options().dtype(at::kInt));
+    auto counter = at::zeros({plan.cells}, query.options().dtype(at::kInt));
     sorted = at::empty({ref.size(0) * 4}, query.options().dtype(at::kFloat));
     auto* shape_ptr = reinterpret_cast<knn_grid::Shape*>(shapes.data_ptr<uint8_t>());
-    const dim3 fill_grid((unsigned)std::min<int64_t>((max_rows + 255) / 256, 4096), (unsigned)ng);
+    const dim3 fill_grid((unsigned)std::min<int64_t>((plan.max_rows + 255) / 256, 4096), (unsigned)ng);
     dispatch_points(st, [&](auto tag) {
       using scalar_t = decltype(tag);
       const scalar_t* r = ref.data_ptr<scalar_t>();
@@ -534,9 +565,9 @@ std::tuple<at::Tensor, at::Tensor> knn_cuda(const at::Tensor& query, const at::T
       C10_CUDA_KERNEL_LAUNCH_CHECK();
       grid_fill<scalar_t, false><<<fill_grid, 256, 0, stream>>>(r, seg_ptr, shape_ptr, counter.data_ptr<int32_t>(), nullptr);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
-      cell_start = at::zeros({cells + 1}, counter.options());
-      cell_start.narrow(0, 1, cells).copy_(counter.cumsum(0, at::kInt));
-      auto cursor = cell_start.narrow(0, 0, cells).clone();
+      cell_start = at::zeros({plan.cells + 1}, counter.options());
+      cell_start.narrow(0, 1, plan.cells).copy_(counter.cumsum(0, at::kInt));
+      auto cursor = cell_start.narrow(0, 0, plan.cells).clone();
       grid_fill<scalar_t, true><<<fill_grid, 256, 0, stream>>>(r, seg_ptr, shape_ptr, cursor.data_ptr<int32_t>(),
                                                               reinterpret_cast<float4*>(sorted.data_ptr<float>()));
       C10_CUDA_KERNEL_LAUNCH_CHECK();
@@ -548,40 +579,88 @@ std::tuple<at::Tensor, at::Tensor> knn_cuda(const at::Tensor& query, const at::T
 
   dispatch_points(st, [&](auto tag) {
     using scalar_t = decltype(tag);
-    {
-      const scalar_t* q = query.data_ptr<scalar_t>();
-      const scalar_t* r = ref.data_ptr<scalar_t>();
-      if (small_k) {
-        launch_small_k<scalar_t>(k, q, r, brute_tiles, (int64_t)brute.size(), grid_tiles, (int64_t)gridq.size(),
-                                 seg_ptr, shape_ptr, start_ptr, sorted_ptr, idx.data_ptr<int64_t>(),
-                                 dist.data_ptr<float>(), stream);
-        return;
-      }
-      auto keys = at::full({m, k}, kNoKey, idx.options());
-      if (!brute.empty()) {
-        select_large_k<scalar_t><<<brute.size(), 32 * kWarpsPerBlock, 0, stream>>>(
-            q, r, reinterpret_cast<const Tile*>(brute_tiles.data_ptr<int32_t>()), seg_ptr, shape_ptr, start_ptr,
-            sorted_ptr, false, k, keys.data_ptr<int64_t>());
-        C10_CUDA_KERNEL_LAUNCH_CHECK();
-      }
-      if (!gridq.empty()) {
-        select_large_k<scalar_t><<<gridq.size(), 32 * kWarpsPerBlock, 0, stream>>>(
-            q, r, reinterpret_cast<const Tile*>(grid_tiles.data_ptr<int32_t>()), seg_ptr, shape_ptr, start_ptr,
-            sorted_ptr, true, k, keys.data_ptr<int64_t>());
-        C10_CUDA_KERNEL_LAUNCH_CHECK();
-      }
-      keys = std::get<0>(keys.sort(/*dim=*/1));
-      const int64_t total = m * k;
-      decode_keys<<<(unsigned)std::min<int64_t>((total + 255) / 256, 65535), 256, 0, stream>>>(
-          keys.data_ptr<int64_t>(), total, idx.data_ptr<int64_t>(), dist.data_ptr<float>());
+    const scalar_t* q = query.data_ptr<scalar_t>();
+    const scalar_t* r = ref.data_ptr<scalar_t>();
+    if (k <= kSmallKMax) {
+      launch_small_k<scalar_t>(k, q, r, plan.brute_tiles, plan.num_brute, plan.grid_tiles, plan.num_grid_tiles,
+                               seg_ptr, shape_ptr, start_ptr, sorted_ptr, idx.data_ptr<int64_t>(),
+                               dist.data_ptr<float>(), stream);
+      return;
+    }
+    auto keys = at::full({m, k}, kNoKey, idx.options());
+    if (plan.num_brute) {
+      select_large_k<scalar_t><<<plan.num_brute, 32 * kWarpsPerBlock, 0, stream>>>(
+          q, r, reinterpret_cast<const Tile*>(plan.brute_tiles.data_ptr<int32_t>()), seg_ptr, shape_ptr, start_ptr,
+          sorted_ptr, false, k, keys.data_ptr<int64_t>());
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     }
+    if (plan.num_grid_tiles) {
+      select_large_k<scalar_t><<<plan.num_grid_tiles, 32 * kWarpsPerBlock, 0, stream>>>(
+          q, r, reinterpret_cast<const Tile*>(plan.grid_tiles.data_ptr<int32_t>()), seg_ptr, shape_ptr, start_ptr,
+          sorted_ptr, true, k, keys.data_ptr<int64_t>());
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    }
+    keys = std::get<0>(keys.sort(/*dim=*/1));
+    const int64_t total = m * k;
+    decode_keys<<<(unsigned)std::min<int64_t>((total + 255) / 256, 65535), 256, 0, stream>>>(
+        keys.data_ptr<int64_t>(), total, idx.data_ptr<int64_t>(), dist.data_ptr<float>());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
   });
+}
+
+void check_pair(const at::Tensor& query, const at::Tensor& ref, int64_t k) {
+  MSECNET_CHECK(query.device() == ref.device(), "query is on ", query.device(), " but ref is on ", ref.device());
+  MSECNET_CHECK(query.scalar_type() == ref.scalar_type(), "query (", query.scalar_type(), ") and ref (",
+                ref.scalar_type(), ") must have the same dtype");
+  const auto st = query.scalar_type();
+  MSECNET_CHECK(st == at::kFloat || st == at::kHalf || st == at::kBFloat16,
+                "knn on CUDA takes float32, float16 or bfloat16 points, got ", st,
+                " (run float64 on the CPU or convert to float32)");
+  MSECNET_CHECK(k > 0, "k must be positive, got ", k);
+  MSECNET_CHECK(query.numel() / 3 < INT32_MAX && ref.numel() / 3 < INT32_MAX, "knn takes fewer than 2^31 points");
+}
+
+std::tuple<at::Tensor, at::Tensor> empty_result(int64_t m, int64_t k, const at::Tensor& like) {
+  return {at::full({m, k}, -1, like.options().dtype(at::kLong)),
+          at::full({m, k}, std::numeric_limits<float>::infinity(), like.options().dtype(at::kFloat))};
+}
+
+std::tuple<at::Tensor, at::Tensor> knn_cuda(const at::Tensor& query, const at::Tensor& query_offsets,
+                                            const at::Tensor& ref, const at::Tensor& ref_offsets, int64_t k) {
+  check_points(query, "query");
+  check_points(ref, "ref");
+  check_pair(query, ref, k);
+  check_offsets(query_offsets, "query_offsets", query);
+  check_offsets(ref_offsets, "ref_offsets", ref);
+  MSECNET_CHECK(query_offsets.numel() == ref_offsets.numel(), "query_offsets has ", query_offsets.numel(),
+                " segments but ref_offsets has ", ref_offsets.numel());
+  const c10::cuda::CUDAGuard guard(query.device());
+  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream().stream();
+  auto [idx, dist] = empty_result(query.size(0), k, query);
+  if (query.size(0) == 0 || ref.size(0) == 0) return {idx, dist};
+  run_plan(plan_packed(query_offsets, ref_offsets, query.size(0), ref.size(0), k), query, ref, k, idx, dist, stream);
+  return {idx, dist};
+}
+
+std::tuple<at::Tensor, at::Tensor> knn_batched_cuda(const at::Tensor& query, const at::Tensor& ref, int64_t k) {
+  check_batched_points(query, "query");
+  check_batched_points(ref, "ref");
+  MSECNET_CHECK(query.size(0) == ref.size(0), "query has batch ", query.size(0), " but ref has batch ", ref.size(0));
+  check_pair(query, ref, k);
+  const c10::cuda::CUDAGuard guard(query.device());
+  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream().stream();
+  const int64_t batch = query.size(0), m = query.size(1), n = ref.size(1);
+  auto [idx, dist] = empty_result(batch * m, k, query);
+  if (batch * m == 0 || n == 0) return {idx, dist};
+  run_plan(plan_uniform(batch, m, n, k, query, stream), query.view({-1, 3}), ref.view({-1, 3}), k, idx, dist, stream);
   return {idx, dist};
 }
 
 }  // namespace
 
-TORCH_LIBRARY_IMPL(msecnet, CUDA, m) { m.impl("knn", &knn_cuda); }
+TORCH_LIBRARY_IMPL(msecnet, CUDA, m) {
+  m.impl("knn", &knn_cuda);
+  m.impl("knn_batched", &knn_batched_cuda);
+}
 
 }  // namespace msecnet

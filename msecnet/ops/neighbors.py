@@ -65,16 +65,24 @@ def _check_knn_inputs(query, query_offsets, ref, ref_offsets):
 def knn_dense_rows(query, ref, k):
     """kNN on dense batches query (B, M, 3), ref (B, N, 3) as packed rows: (idx (B*M, k) int64 rows
     of ref.reshape(-1, 3), -1 past a short cloud; dist2 (B*M, k)). What gathers from flattened
-    features want, without a round trip through local indices."""
+    features want, without a round trip through local indices. On CUDA the equal segment sizes
+    plan the search on the device, so no call waits for the GPU."""
+    if not isinstance(k, int) or k <= 0:
+        raise ValueError(f"k must be a positive integer, got {k!r}")
     if not torch.compiler.is_compiling():
+        _checks.check_same_device(query=query, ref=ref)
         _checks.check_points("query", query, dims=3)
         _checks.check_points("ref", ref, dims=3)
+        if query.dtype != ref.dtype:
+            raise TypeError(f"query ({query.dtype}) and ref ({ref.dtype}) must have the same dtype")
     if query.shape[0] != ref.shape[0]:
         raise ValueError(f"query has batch {query.shape[0]} but ref has batch {ref.shape[0]}")
     batch, m, _ = query.shape
     n = ref.shape[1]
-    return knn(query.reshape(-1, 3), _checks.dense_offsets(batch, m, query.device),
-               ref.reshape(-1, 3), _checks.dense_offsets(batch, n, ref.device), k)
+    if not _backend.native():
+        return knn_reference(query.reshape(-1, 3), _checks.dense_offsets(batch, m, query.device),
+                             ref.reshape(-1, 3), _checks.dense_offsets(batch, n, ref.device), k)
+    return ops().knn_batched(query.contiguous(), ref.contiguous(), k)
 
 
 def knn_dense(query, ref, k):
@@ -90,4 +98,10 @@ def knn_dense(query, ref, k):
 @register_fake("knn")
 def _knn_fake(query, query_offsets, ref, ref_offsets, k):
     shape = (query.shape[0], k)
+    return (query.new_empty(shape, dtype=torch.int64), query.new_empty(shape, dtype=_dist_dtype(query.dtype)))
+
+
+@register_fake("knn_batched")
+def _knn_batched_fake(query, ref, k):
+    shape = (query.shape[0] * query.shape[1], k)
     return (query.new_empty(shape, dtype=torch.int64), query.new_empty(shape, dtype=_dist_dtype(query.dtype)))
