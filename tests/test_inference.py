@@ -176,6 +176,30 @@ def test_same_seed_same_normals_on_each_device(model, cloud, device):
     np.testing.assert_allclose(np.linalg.norm(first, axis=1), 1.0, atol=1e-6)
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_cuda_graph_replays_equal_the_eager_forward(model, cloud, precision):
+    import warnings
+
+    from msecnet.inference import graphs
+    if not ops.has_cuda_kernels():
+        pytest.skip("this build of msecnet has no CUDA kernels")
+    graphs.clear_cache()
+    run = dict(model=copy.deepcopy(model).cuda(), device="cuda", patch_size=PATCH, precision=precision,
+               batch_size=16, seed=3)
+    eager = estimate_normals(cloud, cuda_graphs=False, **run)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a failed capture warns and falls back: make it fail here
+        recorded = estimate_normals(cloud, **run)  # eager first batch, then capture and replays
+        assert len(graphs._cache) == 1
+        replayed = estimate_normals(cloud, **run)  # every batch from the cached graph
+    np.testing.assert_array_equal(replayed, estimate_normals(cloud, **run))  # deterministic
+    for other in (eager, recorded):
+        err = np.degrees(np.arccos(np.clip(np.abs((other * replayed).sum(1)), 0, 1)))
+        assert err.max() < (1e-3 if precision == "fp32" else 0.5), err.max()
+    graphs.clear_cache()
+
+
 def test_merge_mean_and_seed_change_the_result_but_not_the_contract(numpy_normals, model, cloud):
     normals = estimate_normals(cloud, model=model, device="cpu", patch_size=PATCH, seed=1, merge="mean")
     np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-6)

@@ -11,6 +11,7 @@ import torch
 
 from ..patches import PATCH_SIZE, extract_patches
 from ..utils import progress as progress_bar
+from . import graphs
 from .cover import patch_cover
 from .merge import MERGES, NormalMerger
 
@@ -20,7 +21,7 @@ _SHOW_BAR_FROM = 20  # batches; shorter runs finish before a bar is worth drawin
 
 def estimate_normals(points, model=None, device=None, precision="fp32", batch_size=128, merge="ema",
                      seed=0, progress=None, oriented=False, viewpoint=None, patch_size=PATCH_SIZE,
-                     timings=None):
+                     cuda_graphs=None, timings=None):
     """Unit normals (n, 3) of a point cloud, in the caller's type: a numpy array in gives a numpy
     array (float64 stays float64, else float32), a torch tensor gives a tensor of its dtype on its
     device.
@@ -40,6 +41,9 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
     oriented: False returns normals up to sign (what MSECNet estimates); True also makes the signs
         consistent and outward (`msecnet.surface.orient.orient_normals`, towards `viewpoint` if given).
     patch_size: points per patch; the shipped models were trained on 700.
+    cuda_graphs: replay the forward pass as a CUDA graph (`msecnet.inference.graphs`; same results,
+        less CPU time per batch). None = on CUDA when the cloud takes at least 3 batches or this
+        configuration was recorded before; False = always eager.
     timings: optional dict that receives seconds per stage ("cover", "patches", "forward",
         "merge"), with device synchronisation between stages (for benchmarks; slightly slower).
     """
@@ -73,6 +77,9 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
                 centers = patch_cover(xyz, patch_size=patch_size, seed=seed)
             merger = NormalMerger(xyz.shape[0], device, merge)
             batches = range(0, centers.shape[0], batch_size)
+            use_graphs = cuda_graphs is not False and device.type == "cuda"
+            graphed = graphs.cached(model, batch_size, patch_size, precision, device) if use_graphs else None
+            record = use_graphs and graphed is None and (cuda_graphs or len(batches) >= 3)
             if progress is None:  # None lets the bar decide by whether stderr is a terminal
                 hide = True if len(batches) < _SHOW_BAR_FROM else None
             else:
@@ -82,7 +89,14 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
                 with stage("patches"):
                     patches = extract_patches(xyz, batch, k=patch_size)
                 with stage("forward"):
-                    raw = _forward(model, patches.xyz, precision, device)
+                    if graphed is not None:
+                        raw = graphed(patches.xyz)
+                    else:
+                        raw = _forward(model, patches.xyz, precision, device)
+                        if record and patches.xyz.shape[0] == batch_size:  # that batch was the warm-up
+                            forward = lambda m, x: _forward(m, x, precision, device)  # noqa: E731
+                            graphed = graphs.capture(model, forward, batch_size, patch_size, precision, device)
+                            record = False
                 with stage("merge"):
                     merger.update(patches.idx, patches.from_frame(raw.float()))
             normals = merger.result()
@@ -157,7 +171,9 @@ def _tf32(enabled):
 def _forward(model, xyz, precision, device):
     """The network alone runs in the chosen precision: fp32 strict, tf32, or bf16/fp16 autocast."""
     dtype = PRECISIONS[precision]
-    with _tf32(precision == "tf32"), torch.autocast(device.type, dtype=dtype, enabled=dtype is not None):
+    # No autocast cache: each weight is cast once per pass anyway, and a CUDA graph capture needs it off.
+    with _tf32(precision == "tf32"), torch.autocast(device.type, dtype=dtype, enabled=dtype is not None,
+                                                   cache_enabled=False):
         return model(xyz)
 
 

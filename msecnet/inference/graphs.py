@@ -1,0 +1,72 @@
+"""CUDA graphs of the model's forward pass for full-cloud inference.
+
+A forward pass over a batch of patches launches about a thousand small kernels; in eager mode the
+CPU spends more time launching them than the GPU spends running them at d_fused = 256. Recording
+the pass once as a CUDA graph and replaying it for every later batch removes that cost. This is
+exact: in eval mode every patch is computed on its own (BatchNorm uses its running statistics), so
+padding the last, shorter batch with copies of a real patch changes none of the real outputs. It
+needs ops that never wait for the device, which is why the model's neighbourhoods use
+`knn_batched`. The graph reads the parameters where they live, so weights changed in place are
+seen; a model moved or re-created gets a new capture (the cache keys on parameter addresses).
+"""
+import warnings
+import weakref
+from collections import OrderedDict
+
+import torch
+
+_CACHE_SIZE = 2  # captures kept (each holds one batch's activations in its private memory pool)
+_cache = OrderedDict()
+
+
+class GraphedForward:
+    """`forward(model, xyz)` for xyz (P <= batch_size, patch_size, 3), recorded once and replayed."""
+
+    def __init__(self, model, forward, batch_size, patch_size, device):
+        self.model = weakref.ref(model)
+        self.input = torch.zeros(batch_size, patch_size, 3, device=device)
+        self.graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(self.graph):
+            self.output = forward(model, self.input)
+
+    def __call__(self, xyz):
+        n = xyz.shape[0]
+        self.input[:n].copy_(xyz)
+        if n < self.input.shape[0]:  # pad with a real patch: the padded rows' outputs are dropped
+            self.input[n:].copy_(xyz[:1].expand(self.input.shape[0] - n, -1, -1))
+        self.graph.replay()
+        return self.output[:n]
+
+
+def _key(model, batch_size, patch_size, precision, device):
+    tensors = [t.data_ptr() for t in model.parameters()] + [t.data_ptr() for t in model.buffers()]
+    return id(model), tuple(tensors), batch_size, patch_size, precision, str(device)
+
+
+def cached(model, batch_size, patch_size, precision, device):
+    """The capture for this configuration if one was made before, else None."""
+    key = _key(model, batch_size, patch_size, precision, device)
+    entry = _cache.get(key)
+    if entry is None or entry.model() is not model:
+        return None
+    _cache.move_to_end(key)
+    return entry
+
+
+def capture(model, forward, batch_size, patch_size, precision, device):
+    """Record a graph (the caller has run one eager batch as the warm-up); None if this model or
+    build cannot be captured, after a warning, so inference goes on eagerly."""
+    try:
+        entry = GraphedForward(model, forward, batch_size, patch_size, device)
+    except RuntimeError as exc:
+        warnings.warn(f"msecnet: CUDA graph capture failed, running the forward eagerly ({exc})", RuntimeWarning)
+        return None
+    _cache[_key(model, batch_size, patch_size, precision, device)] = entry
+    while len(_cache) > _CACHE_SIZE:
+        _cache.popitem(last=False)
+    return entry
+
+
+def clear_cache():
+    """Drop every recorded graph and the GPU memory it holds."""
+    _cache.clear()
