@@ -195,11 +195,15 @@ def main(argv=None):
                         f.write(profile_table(lambda: estimate_normals(points, model=model, device=device,
                                                                          precision=precision, progress=False,
                                                                          batch_size=args.batch_size), device))
+                if device.type == "cuda":
+                    torch.cuda.reset_peak_memory_stats(device)
                 with ops.use_backend(backend):
                     total, stages, _ = time_config(points, model, device, precision, args.batch_size,
                                                    min(args.warmup, repeats), repeats)
                 results["runs"].append({"d_fused": d, "precision": precision, "backend": backend,
                                         "end_to_end_s": total, **{s + "_s": v for s, v in stages.items()}})
+                if device.type == "cuda":
+                    results["runs"][-1]["peak_gpu_gb"] = round(torch.cuda.max_memory_allocated(device) / 2**30, 2)
                 print(f"  d_fused={d} {precision} {backend}: {total * 1e3:.1f} ms", file=sys.stderr)
     if not args.no_accuracy and len(precisions) > 1:
         model, label = load_accuracy_model(args.weights, args.accuracy_d_fused, device)
