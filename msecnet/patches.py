@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .ops import knn
+from .ops import knn, knn_dense_rows
 
 PATCH_SIZE = 700
 
@@ -43,9 +43,10 @@ def extract_patches(points, centers, k=PATCH_SIZE, offsets=None, center_offsets=
             raise ValueError(
                 f"the cloud has {points.shape[0]} points but a patch needs k={k}; MSECNet works on "
                 f"clouds of at least {k} points (upsample the cloud, or pass a smaller patch size)")
-        offsets = torch.tensor([points.shape[0]], dtype=torch.int32, device=points.device)
-        center_offsets = torch.tensor([centers.shape[0]], dtype=torch.int32, device=points.device)
-    idx, dist2 = knn(points[centers], center_offsets, points, offsets, k)
+        # one cloud: the equal-segment kNN (B = 1), planned without waiting for the device
+        idx, dist2 = knn_dense_rows(points[centers].unsqueeze(0), points.unsqueeze(0), k)
+    else:
+        idx, dist2 = knn(points[centers], center_offsets, points, offsets, k)
     idx = _centre_first(idx, centers)
     local = points[idx] - points[centers].unsqueeze(1)
     scale = dist2[:, -1:].sqrt().clamp_min(torch.finfo(dist2.dtype).tiny).unsqueeze(-1).to(points.dtype)

@@ -18,11 +18,11 @@ reference's next argmin. The pass therefore replays the reference's steps on the
 one batched kNN gives every candidate's patch, an m x m table holds what each candidate adds to the
 others, and the replay (a few hundred integer steps on the host) picks centres until the next one
 would not beat b. It stops early where the reference stops, at the first centre after which every
-point is covered. Two host syncs per pass; about 5-10 passes for 100 000 points.
+point is covered. Two host syncs per pass (the kNN adds none); about 5-10 passes for 100 000 points.
 """
 import torch
 
-from ..ops import knn
+from ..ops import knn_dense_rows
 from ..patches import PATCH_SIZE, _centre_first
 
 POTENTIAL_ONE = 1 << 32          # fixed-point scale of the potential
@@ -44,9 +44,7 @@ def initial_potential(num_points, seed, device):
 
 def neighbourhoods(points, centers, patch_size):
     """k-NN rows of each centre (centre in column 0, as in `extract_patches`) and squared distances."""
-    offsets = torch.tensor([points.shape[0]], dtype=torch.int32, device=points.device)
-    center_offsets = torch.tensor([centers.shape[0]], dtype=torch.int32, device=points.device)
-    idx, dist2 = knn(points[centers], center_offsets, points, offsets, patch_size)
+    idx, dist2 = knn_dense_rows(points[centers].unsqueeze(0), points.unsqueeze(0), patch_size)
     return _centre_first(idx, centers), dist2
 
 
