@@ -9,6 +9,7 @@ import time
 import numpy as np
 import torch
 
+from ..ops import _backend
 from ..patches import PATCH_SIZE, extract_patches
 from ..utils import progress as progress_bar
 from . import graphs
@@ -42,8 +43,8 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
         consistent and outward (`msecnet.surface.orient.orient_normals`, towards `viewpoint` if given).
     patch_size: points per patch; the shipped models were trained on 700.
     cuda_graphs: replay the forward pass as a CUDA graph (`msecnet.inference.graphs`; same results,
-        less CPU time per batch). None = on CUDA when the cloud takes at least 3 batches or this
-        configuration was recorded before; False = always eager.
+        less CPU time per batch). None = on CUDA with our kernels when the cloud takes at least 3
+        batches or this configuration was recorded before; False = always eager.
     timings: optional dict that receives seconds per stage ("cover", "patches", "forward",
         "merge"), with device synchronisation between stages (for benchmarks; slightly slower).
     """
@@ -77,7 +78,8 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
                 centers = patch_cover(xyz, patch_size=patch_size, seed=seed)
             merger = NormalMerger(xyz.shape[0], device, merge)
             batches = range(0, centers.shape[0], batch_size)
-            use_graphs = cuda_graphs is not False and device.type == "cuda"
+            # the pure-PyTorch reference ops read offsets back to the host, which a capture forbids
+            use_graphs = cuda_graphs is not False and device.type == "cuda" and _backend.native()
             graphed = graphs.cached(model, batch_size, patch_size, precision, device) if use_graphs else None
             record = use_graphs and graphed is None and (cuda_graphs or len(batches) >= 3)
             if progress is None:  # None lets the bar decide by whether stderr is a terminal
