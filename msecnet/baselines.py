@@ -35,8 +35,12 @@ def _as_points(points, device):
 
 
 def neighbourhoods(points, k, query_idx=None):
-    """kNN rows (m, k) of `points` for the query rows (all points by default)."""
+    """kNN rows (m, k) of `points` for the query rows (all points by default). float64 clouds on
+    CUDA are searched in float32 (the widest type of the CUDA kNN), about their centre so the
+    coordinates keep their precision; the fits still run in the caller's dtype."""
     n = points.shape[0]
+    if points.is_cuda and points.dtype == torch.float64:
+        points = (points - (points.amin(0) + points.amax(0)) / 2).float()
     offsets = torch.tensor([n], dtype=torch.int32, device=points.device)
     query = points if query_idx is None else points[query_idx]
     # The native kernels take every query at once; the pure-PyTorch reference materialises

@@ -42,8 +42,8 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
     oriented: False returns normals up to sign (what MSECNet estimates); True also makes the signs
         consistent and outward (`msecnet.surface.orient.orient_normals`, towards `viewpoint` if given).
     patch_size: points per patch; the shipped models were trained on 700.
-    cuda_graphs: replay the forward pass as a CUDA graph (`msecnet.inference.graphs`; same results,
-        less CPU time per batch). None = on CUDA with our kernels when the cloud takes at least 3
+    cuda_graphs: replay the forward pass as a CUDA graph (`msecnet.inference.graphs`; the eager
+        results up to rounding, less CPU time per batch). None = on CUDA with our kernels when the cloud takes at least 3
         batches or this configuration was recorded before; False = always eager.
     timings: optional dict that receives seconds per stage ("cover", "patches", "forward",
         "merge"), with device synchronisation between stages (for benchmarks; slightly slower).

@@ -2,11 +2,12 @@
 
 A forward pass over a batch of patches launches about a thousand small kernels; in eager mode the
 CPU spends more time launching them than the GPU spends running them at d_fused = 256. Recording
-the pass once as a CUDA graph and replaying it for every later batch removes that cost. This is
-exact: in eval mode every patch is computed on its own (BatchNorm uses its running statistics), so
-padding the last, shorter batch with copies of a real patch changes none of the real outputs. It
-needs ops that never wait for the device, which is why the model's neighbourhoods use
-`knn_batched`. The graph reads the parameters where they live, so weights changed in place are
+the pass once as a CUDA graph and replaying it for every later batch removes that cost. It computes
+the same function: in eval mode every patch is computed on its own (BatchNorm uses its running
+statistics), so padding the last, shorter batch with copies of a real patch leaves the real outputs
+alone. The results equal the eager ones up to rounding, not bit for bit (cuBLAS may pick other
+kernels inside a capture and for the padded batch), and replays are deterministic. It needs ops
+that never wait for the device, which is why the model's neighbourhoods use `knn_batched`. The graph reads the parameters where they live, so weights changed in place are
 seen; a model moved or re-created gets a new capture (the cache keys on parameter addresses).
 """
 import warnings

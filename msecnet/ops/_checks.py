@@ -6,26 +6,28 @@ _FLOAT_DTYPES_CPU = (torch.float32, torch.float64)
 _FLOAT_DTYPES_CUDA = (torch.float32, torch.float16, torch.bfloat16, torch.float64)
 
 
-def check_points(name, points, dims=2):
+def check_points(name, points, dims=2, on_device=True):
     if not isinstance(points, torch.Tensor):
         raise TypeError(f"{name} must be a torch.Tensor, got {type(points).__name__}")
     if points.dim() != dims or points.shape[-1] != 3:
         want = "(n, 3)" if dims == 2 else "(B, N, 3)"
         raise ValueError(f"{name} must have shape {want}, got {tuple(points.shape)}")
     check_float(name, points)
-    # On CUDA this check would cost a device->host sync per op call (a dozen per model forward), so
-    # there the entry points (estimate_normals, the training data) validate clouds once instead.
+    # On CUDA this check costs a device->host sync: the packed entry points (called once per cloud)
+    # pay it; the dense forms the model calls in every forward pass it with on_device=False, and
+    # the model's own entry points (estimate_normals, the training data) validate clouds once.
     # Under torch.compile value checks would break the graph: they run eagerly only.
-    if _inspect_values(points) and not bool(torch.isfinite(points).all()):
+    if _inspect_values(points, on_device) and not bool(torch.isfinite(points).all()):
         bad = (~torch.isfinite(points)).any(-1).reshape(-1).nonzero().reshape(-1)[:5].tolist()
         raise ValueError(
             f"{name} contains NaN or Inf coordinates (first bad rows: {bad}); "
             "remove or repair those points first")
 
 
-def _inspect_values(t):
-    """Whether value checks (finite, sorted, in range) run: on CPU tensors, outside torch.compile."""
-    return t.device.type == "cpu" and t.numel() > 0 and not torch.compiler.is_compiling()
+def _inspect_values(t, on_device=False):
+    """Whether value checks (finite, sorted, in range) run: outside torch.compile, on CPU tensors,
+    and on device tensors where the caller accepts a sync."""
+    return (t.device.type == "cpu" or on_device) and t.numel() > 0 and not torch.compiler.is_compiling()
 
 
 def check_float(name, t):

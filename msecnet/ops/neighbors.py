@@ -66,13 +66,14 @@ def knn_dense_rows(query, ref, k):
     """kNN on dense batches query (B, M, 3), ref (B, N, 3) as packed rows: (idx (B*M, k) int64 rows
     of ref.reshape(-1, 3), -1 past a short cloud; dist2 (B*M, k)). What gathers from flattened
     features want, without a round trip through local indices. On CUDA the equal segment sizes
-    plan the search on the device, so no call waits for the GPU."""
+    plan the search on the device, so no call waits for the GPU (and coordinates are not checked for
+    NaN/Inf there: see `_checks.check_points`)."""
     if not isinstance(k, int) or k <= 0:
         raise ValueError(f"k must be a positive integer, got {k!r}")
     if not torch.compiler.is_compiling():
         _checks.check_same_device(query=query, ref=ref)
-        _checks.check_points("query", query, dims=3)
-        _checks.check_points("ref", ref, dims=3)
+        _checks.check_points("query", query, dims=3, on_device=False)
+        _checks.check_points("ref", ref, dims=3, on_device=False)
         if query.dtype != ref.dtype:
             raise TypeError(f"query ({query.dtype}) and ref ({ref.dtype}) must have the same dtype")
     if query.shape[0] != ref.shape[0]:

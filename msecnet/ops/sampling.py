@@ -33,8 +33,8 @@ def fps_reference(points, offsets, sample_offsets, start=0):
     return torch.tensor(out, dtype=torch.int64, device=points.device)
 
 
-def _check_fps(points, offsets, sample_offsets, start):
-    _checks.check_points("points", points)
+def _check_fps(points, offsets, sample_offsets, start, on_device):
+    _checks.check_points("points", points, on_device=on_device)
     _checks.check_offsets("offsets", offsets, points.device, points.shape[0])
     _checks.check_offsets("sample_offsets", sample_offsets, points.device)
     if offsets.numel() != sample_offsets.numel():
@@ -55,7 +55,11 @@ def fps(points, offsets, sample_offsets, start=0, total_samples=None):
     """FPS on packed segments. `offsets`/`sample_offsets`: int32 cumulative ends. Returns int64
     global row indices of shape (sample_offsets[-1],). Pass `total_samples` to avoid reading
     sample_offsets[-1] back from the GPU."""
-    _check_fps(points, offsets, sample_offsets, start)
+    return _fps(points, offsets, sample_offsets, start, total_samples, on_device=True)
+
+
+def _fps(points, offsets, sample_offsets, start, total_samples, on_device):
+    _check_fps(points, offsets, sample_offsets, start, on_device)
     if total_samples is None:
         total_samples = int(sample_offsets[-1]) if sample_offsets.numel() else 0
     if not _backend.native():
@@ -64,14 +68,15 @@ def fps(points, offsets, sample_offsets, start=0, total_samples=None):
 
 
 def fps_dense(points, num_samples, start=0):
-    """FPS on a dense batch (B, N, 3): returns (B, num_samples) int64 indices local to each cloud."""
-    _checks.check_points("points", points, dims=3)
+    """FPS on a dense batch (B, N, 3): returns (B, num_samples) int64 indices local to each cloud.
+    On CUDA nothing waits for the device (no value checks: see `_checks.check_points`)."""
+    _checks.check_points("points", points, dims=3, on_device=False)
     batch, n, _ = points.shape
     if not 0 <= num_samples <= n:
         raise ValueError(f"num_samples must be in [0, {n}] for clouds of {n} points, got {num_samples}")
     offsets = _checks.dense_offsets(batch, n, points.device)
     sample_offsets = _checks.dense_offsets(batch, num_samples, points.device)
-    idx = fps(points.reshape(-1, 3), offsets, sample_offsets, start, total_samples=batch * num_samples)
+    idx = _fps(points.reshape(-1, 3), offsets, sample_offsets, start, batch * num_samples, on_device=False)
     base = torch.arange(batch, device=points.device).unsqueeze(1) * n
     return idx.view(batch, num_samples) - base
 
