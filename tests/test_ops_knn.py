@@ -295,6 +295,11 @@ def test_batched_kernel_errors(device):
         knn_dense_rows(torch.rand(2, 5, 3, device=device), torch.rand(2, 5, 3, device=device), 0)
     with pytest.raises(TypeError, match="same dtype"):
         knn_dense_rows(torch.rand(2, 5, 3, device=device), torch.rand(2, 5, 3, device=device).double(), 2)
+    if device.type == "cpu":  # on CUDA the dense form never syncs, so values go unchecked there
+        bad = torch.rand(2, 5, 3)
+        bad[1, 2, 0] = float("nan")
+        with pytest.raises(ValueError, match=r"NaN or Inf.*rows: \[7\]"):
+            knn_dense_rows(bad, torch.rand(2, 5, 3), 2)
 
 
 def test_kernel_errors(device):
