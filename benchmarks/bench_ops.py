@@ -263,14 +263,19 @@ def main(argv=None):
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     parser.add_argument("--json", help="write the rows and machine info to this file")
     parser.add_argument("--quick", action="store_true", help="fewer repeats and smaller reference slices")
-    parser.add_argument("--only", help="run only rows whose name contains this text (e.g. fps)")
+    parser.add_argument("--only", help="run only rows whose name contains this text (e.g. fps), with their (fwd+bwd) rows")
     args = parser.parse_args(argv)
     device = torch.device(args.device)
     bench = Bench(device, args.quick)
     wrap_per_patch(bench.peers)
-    if args.only:
-        original = bench.row
-        bench.row = lambda name, *a, **kw: original(name, *a, **kw) if args.only in name else None
+    if args.only:  # a matching row keeps its "(fwd+bwd)" follower
+        original, last = bench.row, {"matched": False}
+
+        def only_row(name, *a, **kw):
+            if not name.startswith(" "):
+                last["matched"] = args.only in name
+            return original(name, *a, **kw) if last["matched"] else None
+        bench.row = only_row
     info = machine_info(device)
     print(json.dumps(info))
     print(HEADER)

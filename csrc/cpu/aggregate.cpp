@@ -52,6 +52,13 @@ at::Tensor edge_relu_mean_cpu(const at::Tensor& u, const at::Tensor& idx) {
   return out;
 }
 
+// value where d > 0, else 0. Both operands are read unconditionally, so the compiler turns the
+// choice into a vector mask (a conditional load would keep the loop scalar).
+template <typename scalar_t>
+inline scalar_t select_positive(scalar_t d, scalar_t value) {
+  return d > scalar_t(0) ? value : scalar_t(0);
+}
+
 // d out_i / d u: +g_i on every neighbour j with u_j > u_i, -g_i on i itself for each such j, where
 // g_i = grad_out_i / count_i. Row r gathers its own (outgoing) terms, then the incoming ones through
 // the inverse map, in a fixed order.
@@ -62,34 +69,33 @@ at::Tensor edge_relu_mean_backward_cpu(const at::Tensor& grad_out, const at::Ten
   at::Tensor grad_u = at::zeros_like(u);
   if (n == 0 || C == 0) return grad_u;
   const InverseMap inv = inverse_map(idx, n);
-  const at::Tensor counts = valid_counts(idx);
+  // grad_out / count once per row: both terms below read it k times per row.
+  const at::Tensor scaled = grad_out / valid_counts(idx).unsqueeze(1).to(grad_out.scalar_type());
   AT_DISPATCH_FLOATING_TYPES(u.scalar_type(), "edge_relu_mean_backward_cpu", [&] {
     const scalar_t* U = u.const_data_ptr<scalar_t>();
-    const scalar_t* G = grad_out.const_data_ptr<scalar_t>();
+    const scalar_t* G = scaled.const_data_ptr<scalar_t>();
     const int64_t* I = idx.const_data_ptr<int64_t>();
-    const int64_t* cnt = counts.const_data_ptr<int64_t>();
     const int64_t* order = inv.order.const_data_ptr<int64_t>();
     const int64_t* ptr = inv.row_ptr.const_data_ptr<int64_t>();
     scalar_t* GU = grad_u.mutable_data_ptr<scalar_t>();
     at::parallel_for(0, n, kRowGrain, [&](int64_t begin, int64_t end) {
-      std::vector<scalar_t> g(C);
       for (int64_t r = begin; r < end; ++r) {
-        const scalar_t* ur = U + r * C;
-        scalar_t* acc = GU + r * C;
-        const scalar_t cr = static_cast<scalar_t>(cnt[r]);
-        for (int64_t c = 0; c < C; ++c) g[c] = G[r * C + c] / cr;
+        const scalar_t* __restrict ur = U + r * C;
+        const scalar_t* __restrict gr = G + r * C;
+        scalar_t* __restrict acc = GU + r * C;
+        // d/du_r of relu(u_q - u_r) over r's own neighbours q ...
         for (int64_t j = 0; j < k; ++j) {
           const int64_t q = I[r * k + j];
           if (q < 0) continue;
-          const scalar_t* uq = U + q * C;
-          for (int64_t c = 0; c < C; ++c) acc[c] -= uq[c] - ur[c] > scalar_t(0) ? g[c] : scalar_t(0);
+          const scalar_t* __restrict uq = U + q * C;
+          for (int64_t c = 0; c < C; ++c) acc[c] -= select_positive(uq[c] - ur[c], gr[c]);
         }
+        // ... and of relu(u_r - u_i) for every row i that has r as a neighbour (slot order).
         for (int64_t p = ptr[r]; p < ptr[r + 1]; ++p) {
           const int64_t i = order[p] / k;
-          const scalar_t* ui = U + i * C;
-          const scalar_t* gi = G + i * C;
-          const scalar_t ci = static_cast<scalar_t>(cnt[i]);
-          for (int64_t c = 0; c < C; ++c) acc[c] += ur[c] - ui[c] > scalar_t(0) ? gi[c] / ci : scalar_t(0);
+          const scalar_t* __restrict ui = U + i * C;
+          const scalar_t* __restrict gi = G + i * C;
+          for (int64_t c = 0; c < C; ++c) acc[c] += select_positive(ur[c] - ui[c], gi[c]);
         }
       }
     });
