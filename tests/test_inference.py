@@ -168,6 +168,19 @@ def test_torch_in_torch_out_same_seed_same_normals(numpy_normals, model, cloud):
     assert model.training is False
 
 
+def test_patch_chunks_do_not_change_the_normals(model, cloud, monkeypatch):
+    """Patches are built for many batches at once; any chunk size gives the same normals (on the
+    CPU bit for bit; the orchestration is the same on every device)."""
+    from msecnet.inference import estimate
+    run = dict(model=model, device="cpu", patch_size=PATCH, batch_size=8, seed=2)
+    monkeypatch.setattr(estimate, "PATCH_CHUNK", 8)  # one batch per chunk: the per-batch build
+    per_batch = estimate_normals(cloud, **run)
+    monkeypatch.setattr(estimate, "PATCH_CHUNK", 20)  # not a multiple of the batch: rounds to 16
+    np.testing.assert_array_equal(estimate_normals(cloud, **run), per_batch)
+    monkeypatch.setattr(estimate, "PATCH_CHUNK", 4096)  # every patch at once
+    np.testing.assert_array_equal(estimate_normals(cloud, **run), per_batch)
+
+
 def test_same_seed_same_normals_on_each_device(model, cloud, device):
     precision = "bf16" if device.type == "cuda" else "fp32"
     run = dict(model=copy.deepcopy(model), device=device, patch_size=PATCH, precision=precision, seed=4)

@@ -18,6 +18,9 @@ from .merge import MERGES, NormalMerger
 
 PRECISIONS = {"fp32": None, "tf32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 _SHOW_BAR_FROM = 20  # batches; shorter runs finish before a bar is worth drawing
+# Patches are built for about this many centres at once (a whole number of batches): one kNN call,
+# hence one search grid over the cloud, per chunk rather than per batch (~60 MB of patches at 700).
+PATCH_CHUNK = 2048
 
 
 def estimate_normals(points, model=None, device=None, precision="fp32", batch_size=128, merge="ema",
@@ -86,10 +89,12 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
                 hide = True if len(batches) < _SHOW_BAR_FROM else None
             else:
                 hide = not progress
+            chunk = batch_size * max(1, PATCH_CHUNK // batch_size)
             for start in progress_bar(batches, desc="msecnet patches", unit="batch", disable=hide):
-                batch = centers[start:start + batch_size]
-                with stage("patches"):
-                    patches = extract_patches(xyz, batch, k=patch_size)
+                if start % chunk == 0:
+                    with stage("patches"):
+                        built = extract_patches(xyz, centers[start:start + chunk], k=patch_size)
+                patches = built.rows(start % chunk, start % chunk + batch_size)
                 with stage("forward"):
                     if graphed is not None:
                         raw = graphed(patches.xyz)
