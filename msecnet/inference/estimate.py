@@ -81,10 +81,7 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
                 centers = patch_cover(xyz, patch_size=patch_size, seed=seed)
             merger = NormalMerger(xyz.shape[0], device, merge)
             batches = range(0, centers.shape[0], batch_size)
-            # the pure-PyTorch reference ops read offsets back to the host, which a capture forbids
-            use_graphs = cuda_graphs is not False and device.type == "cuda" and _backend.native()
-            graphed = graphs.cached(model, batch_size, patch_size, precision, device) if use_graphs else None
-            record = use_graphs and graphed is None and (cuda_graphs or len(batches) >= 3)
+            forward = _BatchForward(model, precision, device, batch_size, patch_size, cuda_graphs, len(batches))
             if progress is None:  # None lets the bar decide by whether stderr is a terminal
                 hide = True if len(batches) < _SHOW_BAR_FROM else None
             else:
@@ -96,14 +93,7 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
                         built = extract_patches(xyz, centers[start:start + chunk], k=patch_size)
                 patches = built.rows(start % chunk, start % chunk + batch_size)
                 with stage("forward"):
-                    if graphed is not None:
-                        raw = graphed(patches.xyz)
-                    else:
-                        raw = _forward(model, patches.xyz, precision, device)
-                        if record and patches.xyz.shape[0] == batch_size:  # that batch was the warm-up
-                            forward = lambda m, x: _forward(m, x, precision, device)  # noqa: E731
-                            graphed = graphs.capture(model, forward, batch_size, patch_size, precision, device)
-                            record = False
+                    raw = forward(patches.xyz)
                 with stage("merge"):
                     merger.update(patches.idx, patches.from_frame(raw.float()))
             normals = merger.result()
@@ -182,6 +172,32 @@ def _forward(model, xyz, precision, device):
     with _tf32(precision == "tf32"), torch.autocast(device.type, dtype=dtype, enabled=dtype is not None,
                                                    cache_enabled=False):
         return model(xyz)
+
+
+class _BatchForward:
+    """The network on one batch of patches: eagerly, or replayed from a CUDA graph. With
+    `cuda_graphs` None, a graph is recorded on CUDA (with our kernels: the pure-PyTorch references
+    read offsets back to the host, which a capture forbids) for runs of at least 3 batches, right
+    after the first full batch has run eagerly as the warm-up; a recorded graph is reused."""
+
+    def __init__(self, model, precision, device, batch_size, patch_size, cuda_graphs, num_batches):
+        self.model, self.precision, self.device = model, precision, device
+        self.config = (batch_size, patch_size, precision, device)
+        usable = cuda_graphs is not False and device.type == "cuda" and _backend.native()
+        self.graph = graphs.cached(model, *self.config) if usable else None
+        self.record = usable and self.graph is None and (cuda_graphs or num_batches >= 3)
+
+    def __call__(self, xyz):
+        if self.graph is not None:
+            return self.graph(xyz)
+        raw = self.eager(self.model, xyz)
+        if self.record and xyz.shape[0] == self.config[0]:
+            self.graph = graphs.capture(self.model, self.eager, *self.config)
+            self.record = False
+        return raw
+
+    def eager(self, model, xyz):
+        return _forward(model, xyz, self.precision, self.device)
 
 
 class _StageTimer:
