@@ -139,6 +139,17 @@ def test_gather_max_argmax_and_ties(device):
     assert argmax.tolist() == [[1, 0], [-1, -1], [2, 2]]
 
 
+def test_gather_max_propagates_nan(device):
+    x = torch.rand(6, 4, device=device)
+    x[2, 1] = x[4, 1] = float("nan")
+    idx = torch.tensor([[0, 2, 3, 4], [4, 5, -1, -1], [1, 5, 0, 3]], device=device)
+    values, argmax = torch.ops.msecnet.gather_max(x, idx)
+    want = mops.gather_max_reference(x, idx)
+    assert torch.equal(values.isnan(), want.isnan()) and values.isnan().sum() == 2
+    torch.testing.assert_close(values.nan_to_num(), want.nan_to_num())
+    assert argmax[0, 1] == 2 and argmax[1, 1] == 4  # the first NaN slot is kept
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
 @pytest.mark.parametrize("name", sorted(OPS))
 def test_cuda_matches_cpu(name, dtype, seed):

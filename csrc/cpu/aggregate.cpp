@@ -117,26 +117,34 @@ std::tuple<at::Tensor, at::Tensor> gather_max_cpu(const at::Tensor& x, const at:
     scalar_t* V = values.mutable_data_ptr<scalar_t>();
     int64_t* A = argmax.mutable_data_ptr<int64_t>();
     at::parallel_for(0, m, kRowGrain, [&](int64_t begin, int64_t end) {
+      // The winning slot per channel as int32 beside the float values, so the compare-and-select
+      // loop runs on vectors of one width; the rows are looked up once at the end.
+      std::vector<int32_t> slot(C);
       for (int64_t i = begin; i < end; ++i) {
-        scalar_t* v = V + i * C;
+        scalar_t* __restrict v = V + i * C;
         int64_t* a = A + i * C;
-        bool first = true;
+        int64_t first = -1;
         for (int64_t j = 0; j < k; ++j) {
           const int64_t r = I[i * k + j];
           if (r < 0) continue;
-          const scalar_t* xr = X + r * C;
-          if (first) {
+          const scalar_t* __restrict xr = X + r * C;
+          if (first < 0) {
             std::copy(xr, xr + C, v);
-            std::fill(a, a + C, r);
-            first = false;
+            std::fill(slot.begin(), slot.end(), (int32_t)j);
+            first = j;
             continue;
           }
+          int32_t* __restrict s = slot.data();
+          const int32_t jj = (int32_t)j;
           for (int64_t c = 0; c < C; ++c) {
-            const bool take = xr[c] > v[c] || (xr[c] != xr[c] && v[c] == v[c]);
-            v[c] = take ? xr[c] : v[c];
-            a[c] = take ? r : a[c];
+            const scalar_t x = xr[c], cur = v[c];
+            const bool take = (x > cur) | ((x != x) & (cur == cur));  // NaN wins, first NaN kept
+            v[c] = take ? x : cur;
+            s[c] = take ? jj : s[c];
           }
         }
+        if (first >= 0)
+          for (int64_t c = 0; c < C; ++c) a[c] = I[i * k + slot[c]];
       }
     });
   });
