@@ -42,21 +42,26 @@ def pca_frames(xyz):
 def extract_patches(points, centers, k=PATCH_SIZE, offsets=None, center_offsets=None):
     """Build patches around `centers` (int64 rows of `points`, (n, 3)). For a packed batch of clouds
     pass their int32 cumulative `offsets` and the centres grouped by cloud with `center_offsets`."""
-    if offsets is None:
-        if points.shape[0] < k:
-            raise ValueError(
-                f"the cloud has {points.shape[0]} points but a patch needs k={k}; MSECNet works on "
-                f"clouds of at least {k} points (upsample the cloud, or pass a smaller patch size)")
-        # one cloud: the equal-segment kNN (B = 1), planned without waiting for the device
-        idx, dist2 = knn_dense_rows(points[centers].unsqueeze(0), points.unsqueeze(0), k)
-    else:
-        idx, dist2 = knn(points[centers], center_offsets, points, offsets, k)
-    idx = _centre_first(idx, centers)
+    if offsets is None and points.shape[0] < k:
+        raise ValueError(
+            f"the cloud has {points.shape[0]} points but a patch needs k={k}; MSECNet works on "
+            f"clouds of at least {k} points (upsample the cloud, or pass a smaller patch size)")
+    idx, dist2 = neighbourhoods(points, centers, k, offsets, center_offsets)
     local = points[idx] - points[centers].unsqueeze(1)
     scale = dist2[:, -1:].sqrt().clamp_min(torch.finfo(dist2.dtype).tiny).unsqueeze(-1).to(points.dtype)
     local = local / scale
     rotation = pca_frames(local)
     return Patches(idx=idx, xyz=local @ rotation, rotation=rotation, dist2=dist2)
+
+
+def neighbourhoods(points, centers, k, offsets=None, center_offsets=None):
+    """The k nearest rows of each centre, centre in column 0, and their squared distances; packed
+    clouds as in `extract_patches`."""
+    if offsets is None:  # one cloud: the equal-segment kNN (B = 1), planned without waiting for the device
+        idx, dist2 = knn_dense_rows(points[centers].unsqueeze(0), points.unsqueeze(0), k)
+    else:
+        idx, dist2 = knn(points[centers], center_offsets, points, offsets, k)
+    return _centre_first(idx, centers), dist2
 
 
 def _centre_first(idx, centers):

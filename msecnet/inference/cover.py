@@ -22,8 +22,7 @@ point is covered. Two host syncs per pass (the kNN adds none); about 5-10 passes
 """
 import torch
 
-from ..ops import knn_dense_rows
-from ..patches import PATCH_SIZE, _centre_first
+from ..patches import PATCH_SIZE, neighbourhoods
 
 POTENTIAL_ONE = 1 << 32          # fixed-point scale of the potential
 TIE_BREAK_RANGE = 1e-3           # initial potentials ~ U(0, 1e-3)
@@ -40,12 +39,6 @@ def initial_potential(num_points, seed, device):
     gen = torch.Generator().manual_seed(int(seed))
     u = torch.rand(num_points, generator=gen, dtype=torch.float64)
     return (u * (TIE_BREAK_RANGE * POTENTIAL_ONE)).round().long().to(device)
-
-
-def neighbourhoods(points, centers, patch_size):
-    """k-NN rows of each centre (centre in column 0, as in `extract_patches`) and squared distances."""
-    idx, dist2 = knn_dense_rows(points[centers].unsqueeze(0), points.unsqueeze(0), patch_size)
-    return _centre_first(idx, centers), dist2
 
 
 def potential_increments(dist2, inner):
