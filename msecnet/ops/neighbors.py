@@ -41,25 +41,30 @@ def knn(query, query_offsets, ref, ref_offsets, k):
 
     Under torch.compile the value checks (NaN/Inf, offset contents) are skipped so the graph has no
     breaks; the kernels still check shapes, dtypes, devices and offsets."""
-    if not isinstance(k, int) or k <= 0:
-        raise ValueError(f"k must be a positive integer, got {k!r}")
+    _check_k(k)
     if not torch.compiler.is_compiling():
-        _check_knn_inputs(query, query_offsets, ref, ref_offsets)
+        _check_pair(query, ref, dims=2, on_device=True)
+        _checks.check_offsets("query_offsets", query_offsets, query.device, query.shape[0])
+        _checks.check_offsets("ref_offsets", ref_offsets, ref.device, ref.shape[0])
+        if query_offsets.numel() != ref_offsets.numel():
+            raise ValueError(f"query_offsets has {query_offsets.numel()} segments, ref_offsets {ref_offsets.numel()}")
     if not _backend.native():
         return knn_reference(query, query_offsets, ref, ref_offsets, k)
     return ops().knn(query.contiguous(), query_offsets.contiguous(), ref.contiguous(), ref_offsets.contiguous(), k)
 
 
-def _check_knn_inputs(query, query_offsets, ref, ref_offsets):
+def _check_k(k):
+    if not isinstance(k, int) or k <= 0:
+        raise ValueError(f"k must be a positive integer, got {k!r}")
+
+
+def _check_pair(query, ref, dims, on_device):
+    """query and ref: point tensors of one device and dtype (values checked as `check_points` says)."""
     _checks.check_same_device(query=query, ref=ref)
-    _checks.check_points("query", query)
-    _checks.check_points("ref", ref)
+    _checks.check_points("query", query, dims=dims, on_device=on_device)
+    _checks.check_points("ref", ref, dims=dims, on_device=on_device)
     if query.dtype != ref.dtype:
         raise TypeError(f"query ({query.dtype}) and ref ({ref.dtype}) must have the same dtype")
-    _checks.check_offsets("query_offsets", query_offsets, query.device, query.shape[0])
-    _checks.check_offsets("ref_offsets", ref_offsets, ref.device, ref.shape[0])
-    if query_offsets.numel() != ref_offsets.numel():
-        raise ValueError(f"query_offsets has {query_offsets.numel()} segments, ref_offsets {ref_offsets.numel()}")
 
 
 def knn_dense_rows(query, ref, k):
@@ -68,14 +73,9 @@ def knn_dense_rows(query, ref, k):
     features want, without a round trip through local indices. On CUDA the equal segment sizes
     plan the search on the device, so no call waits for the GPU (and coordinates are not checked for
     NaN/Inf there: see `_checks.check_points`)."""
-    if not isinstance(k, int) or k <= 0:
-        raise ValueError(f"k must be a positive integer, got {k!r}")
+    _check_k(k)
     if not torch.compiler.is_compiling():
-        _checks.check_same_device(query=query, ref=ref)
-        _checks.check_points("query", query, dims=3, on_device=False)
-        _checks.check_points("ref", ref, dims=3, on_device=False)
-        if query.dtype != ref.dtype:
-            raise TypeError(f"query ({query.dtype}) and ref ({ref.dtype}) must have the same dtype")
+        _check_pair(query, ref, dims=3, on_device=False)
     if query.shape[0] != ref.shape[0]:
         raise ValueError(f"query has batch {query.shape[0]} but ref has batch {ref.shape[0]}")
     batch, m, _ = query.shape
