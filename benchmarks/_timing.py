@@ -1,5 +1,6 @@
 """Shared timing helper for the benchmarks: warm-up, then the median of repeats; on CUDA the time
 between two events on the current stream (synchronised before reading), on the CPU wall time."""
+import os
 import statistics
 import time
 
@@ -32,6 +33,15 @@ def time_call(fn, device="cpu", repeats=5, warmup=1, budget_s=None):
         if budget_s is not None and spent >= budget_s:
             break
     return statistics.median(times)
+
+
+def write_profile(path, title, fn, device="cpu"):
+    """`profile_table` of `fn` into `path` under `title`, once: a run that profiles its first
+    configuration leaves later ones alone."""
+    if not path or os.path.exists(path):
+        return
+    with open(path, "w") as f:
+        f.write(f"{title}\n{profile_table(fn, device)}")
 
 
 def profile_table(fn, device="cpu", steps=3, row_limit=30):

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _timing import profile_table  # noqa: E402
+from _timing import write_profile  # noqa: E402
 
 from msecnet import io, ops
 from msecnet.inference import PRECISIONS, estimate_normals
@@ -189,12 +189,10 @@ def main(argv=None):
         for precision in precisions:
             for backend in backends:
                 repeats = args.repeats if backend == "native" else args.reference_repeats
-                if args.profile and backend == "native" and not os.path.exists(args.profile):
-                    with open(args.profile, "w") as f:
-                        f.write(f"estimate_normals d_fused={d} {precision}, {len(points)} points\n")
-                        f.write(profile_table(lambda: estimate_normals(points, model=model, device=device,
-                                                                         precision=precision, progress=False,
-                                                                         batch_size=args.batch_size), device))
+                if backend == "native":
+                    write_profile(args.profile, f"estimate_normals d_fused={d} {precision}, {len(points)} points",
+                                  lambda: estimate_normals(points, model=model, device=device, precision=precision,
+                                                           progress=False, batch_size=args.batch_size), device)
                 if device.type == "cuda":
                     torch.cuda.reset_peak_memory_stats(device)
                 with ops.use_backend(backend):

@@ -22,7 +22,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, ".."))
 sys.path.insert(0, HERE)
 
-from _timing import profile_table, time_call  # noqa: E402
+from _timing import time_call, write_profile  # noqa: E402
 from msecnet import ops  # noqa: E402
 from msecnet.model import MSECNet  # noqa: E402
 from msecnet.training.dataset import EpochSampler, PackedClouds  # noqa: E402
@@ -80,10 +80,9 @@ def bench_one(data, d_fused, precision, backend, args, device):
         torch.cuda.empty_cache()
         torch.cuda.reset_peak_memory_stats(device)
     try:
-        if args.profile and backend == "native" and not os.path.exists(args.profile):  # the first native config
-            with open(args.profile, "w") as f:
-                f.write(f"training step d_fused={d_fused} {precision} {backend}, batch {args.batch_size}\n")
-                f.write(profile_table(step, device))
+        if backend == "native":
+            write_profile(args.profile, f"training step d_fused={d_fused} {precision}, batch {args.batch_size}",
+                          step, device)
         median = time_call(step, device, repeats=args.iters, warmup=args.warmup) * 1e3
         data_median = time_call(patches, device, repeats=args.iters, warmup=1) * 1e3
     except torch.cuda.OutOfMemoryError:
