@@ -123,15 +123,15 @@ std::tuple<at::Tensor, at::Tensor> gather_max_cpu(const at::Tensor& x, const at:
       for (int64_t i = begin; i < end; ++i) {
         scalar_t* __restrict v = V + i * C;
         int64_t* a = A + i * C;
-        int64_t first = -1;
+        bool any = false;
         for (int64_t j = 0; j < k; ++j) {
           const int64_t r = I[i * k + j];
           if (r < 0) continue;
           const scalar_t* __restrict xr = X + r * C;
-          if (first < 0) {
+          if (!any) {
             std::copy(xr, xr + C, v);
             std::fill(slot.begin(), slot.end(), (int32_t)j);
-            first = j;
+            any = true;
             continue;
           }
           int32_t* __restrict s = slot.data();
@@ -143,7 +143,7 @@ std::tuple<at::Tensor, at::Tensor> gather_max_cpu(const at::Tensor& x, const at:
             s[c] = take ? jj : s[c];
           }
         }
-        if (first >= 0)
+        if (any)
           for (int64_t c = 0; c < C; ++c) a[c] = I[i * k + slot[c]];
       }
     });

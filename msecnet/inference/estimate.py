@@ -46,8 +46,8 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
         consistent and outward (`msecnet.surface.orient.orient_normals`, towards `viewpoint` if given).
     patch_size: points per patch; the shipped models were trained on 700.
     cuda_graphs: replay the forward pass as a CUDA graph (`msecnet.inference.graphs`; the eager
-        results up to rounding, less CPU time per batch). None = on CUDA with our kernels when the cloud takes at least 3
-        batches or this configuration was recorded before; False = always eager.
+        results up to rounding, less CPU time per batch). None = on CUDA with our kernels when the
+        cloud takes at least 3 batches or this configuration was recorded before; False = always eager.
     timings: optional dict that receives seconds per stage ("cover", "patches", "forward",
         "merge"), with device synchronisation between stages (for benchmarks; slightly slower).
     """
@@ -181,8 +181,8 @@ class _BatchForward:
     after the first full batch has run eagerly as the warm-up; a recorded graph is reused."""
 
     def __init__(self, model, precision, device, batch_size, patch_size, cuda_graphs, num_batches):
-        self.model, self.precision, self.device = model, precision, device
-        self.config = (batch_size, patch_size, precision, device)
+        self.model, self.precision, self.device, self.batch_size = model, precision, device, batch_size
+        self.config = (batch_size, patch_size, precision, device)  # what a recorded graph is keyed on
         usable = cuda_graphs is not False and device.type == "cuda" and _backend.native()
         self.graph = graphs.cached(model, *self.config) if usable else None
         self.record = usable and self.graph is None and (cuda_graphs or num_batches >= 3)
@@ -191,7 +191,7 @@ class _BatchForward:
         if self.graph is not None:
             return self.graph(xyz)
         raw = self.eager(self.model, xyz)
-        if self.record and xyz.shape[0] == self.config[0]:
+        if self.record and xyz.shape[0] == self.batch_size:
             self.graph = graphs.capture(self.model, self.eager, *self.config)
             self.record = False
         return raw
