@@ -43,17 +43,17 @@ step_bench-train() {
     --json "$LOGS/bench_train_reference.json"
 }
 # The suite is regenerated there from the carried CGAL meshes (the clouds are too big to carry);
-# the marker file tells a training step started in the background that the suite is complete.
+# while the marker file of a background suite step exists, a training step waits for it.
 step_suite() {
   python -m msecnet.cli data make-suite data_cache/suite --meshes .carry/meshes --jobs 12 > "$LOGS/suite.log" 2>&1
-  touch data_cache/suite.done
+  rm -f data_cache/suite.writing
 }
-step_suite-bg() { step_suite & }
+step_suite-bg() { mkdir -p data_cache && touch data_cache/suite.writing; step_suite & }
 # A resumable run of the specified protocol; TRAIN_MINUTES of it per call, then its state to $OUT.
 step_train() {
   local run=runs/${RUN:-d512} resume=""
   [ -f "$run/checkpoints/last/index.json" ] && resume=--resume
-  while [ ! -f data_cache/suite.done ]; do sleep 2; done
+  while [ -f data_cache/suite.writing ]; do sleep 2; done
   python -m msecnet.cli train data_cache/suite --out "$run" $resume --d-fused "${D_FUSED:-512}" ${TRAIN_ARGS:-} \
     --precision "${PRECISION:-tf32}" --device cuda --time-limit "${TRAIN_MINUTES:-6}" --checkpoint-minutes 3
   cp "$run/log.jsonl" "$LOGS/${RUN:-d512}_log.jsonl"
@@ -86,7 +86,7 @@ step_bench-infer() {
   python benchmarks/bench_inference.py --device cuda --d-fused ${INFER_WIDTHS:-256 512 1024} --backends native --repeats 5 \
     ${INFER_ARGS:-} --json "$LOGS/bench_inference.json" --profile "$LOGS/profile_inference.txt"
 }
-# Ten million points end to end (a generated torus), bounded memory and a progress bar.
+# Ten million points end to end (a generated torus): time per stage and bounded memory.
 step_infer-10m() {
   python benchmarks/bench_inference.py --device cuda --points 10000000 --d-fused 256 --precisions bf16 \
     --backends native --warmup 0 --repeats 1 --no-accuracy --json "$LOGS/bench_inference_10m.json" 2>&1 | tail -8
