@@ -25,10 +25,6 @@ class Patches:
         """Vectors (P, k, 3) in the patch frame (predictions) -> cloud axes."""
         return vectors @ self.rotation.transpose(1, 2)
 
-    def rows(self, start, stop):
-        """Patches start .. stop - 1 (views, no copy)."""
-        return Patches(self.idx[start:stop], self.xyz[start:stop], self.rotation[start:stop], self.dist2[start:stop])
-
 
 def pca_frames(xyz):
     """Rotation U (P, 3, 3) per patch: eigenvectors of the covariance about the patch mean, by

@@ -169,8 +169,8 @@ def test_torch_in_torch_out_same_seed_same_normals(numpy_normals, model, cloud):
 
 
 def test_patch_chunks_do_not_change_the_normals(model, cloud, monkeypatch):
-    """Patches are built for many batches at once; any chunk size gives the same normals (on the
-    CPU bit for bit; the orchestration is the same on every device)."""
+    """Patches are built and merged for many batches at once; any chunk size gives the same normals
+    (on the CPU bit for bit; the orchestration is the same on every device)."""
     from msecnet.inference import estimate
     run = dict(model=model, device="cpu", patch_size=PATCH, batch_size=8, seed=2)
     monkeypatch.setattr(estimate, "PATCH_CHUNK", 8)  # one batch per chunk: the per-batch build

@@ -18,8 +18,9 @@ from .merge import MERGES, NormalMerger
 
 PRECISIONS = {"fp32": None, "tf32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 _SHOW_BAR_FROM = 20  # batches; shorter runs finish before a bar is worth drawing
-# Patches are built for about this many centres at once (a whole number of batches): one kNN call,
-# hence one search grid over the cloud, per chunk rather than per batch (~60 MB of patches at 700).
+# Patches are built and merged for about this many centres at once (a whole number of batches):
+# one kNN call (one search grid over the cloud) and one merge (one host sync, a few dozen small
+# kernels) per chunk rather than per batch; ~75 MB of patches and predictions at 700.
 PATCH_CHUNK = 2048
 
 
@@ -88,14 +89,16 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
                 hide = not progress
             chunk = batch_size * max(1, PATCH_CHUNK // batch_size)
             for start in progress_bar(batches, desc="msecnet patches", unit="batch", disable=hide):
-                if start % chunk == 0:
+                at = start % chunk
+                if at == 0:
                     with stage("patches"):
                         built = extract_patches(xyz, centers[start:start + chunk], k=patch_size)
-                patches = built.rows(start % chunk, start % chunk + batch_size)
+                        predicted = torch.empty_like(built.xyz)
                 with stage("forward"):
-                    raw = forward(patches.xyz)
-                with stage("merge"):
-                    merger.update(patches.idx, patches.from_frame(raw.float()))
+                    predicted[at:at + batch_size] = forward(built.xyz[at:at + batch_size])
+                if at + batch_size >= built.idx.shape[0]:  # the chunk's last batch
+                    with stage("merge"):
+                        merger.update(built.idx, built.from_frame(predicted))
             normals = merger.result()
     finally:
         model.train(was_training)
