@@ -9,7 +9,7 @@
 //  * Large segments: a uniform grid per segment (csrc/cpu/knn_grid.h), built on the device with a
 //    counting sort (bounding box -> cell counts -> scan -> scatter), then searched ring by ring.
 //  * k <= 32: each thread keeps its query's K-best list in registers (K = 4, 9, 16 or 32 >= k).
-//  * k > 32: a warp per query selects the k smallest 64-bit keys (distance bits << 32 | row) with
+//  * k > 32: a block per query selects the k smallest 64-bit keys (distance bits << 32 | row) with
 //    an 8-bit radix select over its candidates (the whole segment, or the grid cells within a
 //    radius that provably holds k points), writes them unsorted, and one segmented sort orders
 //    every row. No k limit; scratch is one int64 per output slot.
@@ -36,11 +36,13 @@ constexpr int64_t kBruteMax = 4096;   // ref points per segment up to which brut
 constexpr int64_t kBruteRatio = 8;    // ... or fewer than kBruteRatio * k
 constexpr int kTileQueries = 128;     // queries per block (one thread each) for k <= 32
 constexpr int kChunk = 1024;          // ref points staged in shared memory at a time
-constexpr int kWarpsPerBlock = 8;     // queries per block (one warp each) for k > 32
 constexpr int64_t kSmallKMax = 32;
 constexpr int64_t kNoKey = std::numeric_limits<int64_t>::max();
 
 bool use_grid(int64_t num_ref, int64_t k) { return num_ref > kBruteMax && num_ref > kBruteRatio * k; }
+
+// Queries per block: a thread each for k <= 32, a whole block each above (select_large_k).
+int queries_per_tile(int64_t k) { return k <= kSmallKMax ? kTileQueries : 1; }
 
 // A tile: queries q0 .. q1 - 1 of one segment; `a, b` = its ref rows r0, r1 (brute force) or
 // (grid number, unused) for grid segments.
@@ -239,21 +241,56 @@ __global__ void __launch_bounds__(kTileQueries) grid_small_k(const scalar_t* __r
 }
 
 // ---------------------------------------------------------------------------------------------
-// k > 32: warp per query, radix select over 64-bit keys.
+// k > 32: a block per query, radix select over 64-bit keys. A whole block rather than a warp per
+// query: patch extraction asks for a few hundred queries at a time, too few warps to fill the GPU.
+constexpr int kSelectThreads = 256;  // threads per query; also the number of radix bins (8 bits)
+
 __device__ __forceinline__ uint64_t make_key(float d, int32_t row) {
   return ((uint64_t)__float_as_uint(d) << 32) | (uint32_t)row;
 }
 
-// Candidates of one query, visited by a whole warp in lockstep (uniform trip counts, so
-// fn(valid, key) may use warp collectives). Brute force: all refs of the segment.
+struct SelectShared {
+  int32_t hist[kSelectThreads];
+  int32_t row_slot[kSelectThreads];  // grid rows of a chunk: sorted slot of the row's flat index 0
+  int32_t row_end[kSelectThreads];   // ... and the flat index one past the row
+  int32_t scratch[kSelectThreads / 32];
+  int32_t digit, before, in_bin, count;
+};
+
+// Exclusive prefix sum of one value per thread over the block; `total` gets the block's sum.
+// Every thread of the block must call it (it synchronises).
+__device__ int32_t block_exclusive_scan(int32_t v, int32_t* scratch, int32_t& total) {
+  const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5;
+  int32_t incl = v;
+#pragma unroll
+  for (int o = 1; o < 32; o <<= 1) {
+    const int32_t u = __shfl_up_sync(0xffffffffu, incl, o);
+    if (lane >= o) incl += u;
+  }
+  if (lane == 31) scratch[warp] = incl;
+  __syncthreads();
+  int32_t before = 0;
+  total = 0;
+#pragma unroll
+  for (int w = 0; w < kSelectThreads / 32; ++w) {
+    const int32_t s = scratch[w];
+    before += w < warp ? s : 0;
+    total += s;
+  }
+  __syncthreads();  // scratch is free again
+  return before + incl - v;
+}
+
+// Candidates of one query, visited by the whole block with the same trip count in every thread
+// (so fn(valid, key) may use warp collectives). Brute force: all refs of the segment.
 template <typename scalar_t>
 struct SegmentCandidates {
   const scalar_t* ref;
   int32_t r0, r1;
   template <typename Fn>
-  __device__ void visit(const float q[3], int lane, Fn&& fn) const {
-    for (int32_t base = r0; base < r1; base += 32) {
-      const int32_t p = base + lane;
+  __device__ void visit(const float q[3], SelectShared&, Fn&& fn) const {
+    for (int32_t base = r0; base < r1; base += kSelectThreads) {
+      const int32_t p = base + threadIdx.x;
       const bool valid = p < r1;
       float x[3] = {0.f, 0.f, 0.f};
       if (valid) load_point(ref, p, x);
@@ -262,143 +299,158 @@ struct SegmentCandidates {
   }
 };
 
-// Grid: points within radius rho (rho2 = rho^2) of the query, cell rows z, y over [lo, hi].
+// Grid: points within radius rho (rho2 = rho^2) of the query. Rows (y, z) of the box [lo, hi]
+// are trimmed to the cells along x that can reach the ball, then the block walks the rows' points
+// as one flat range, a chunk of kSelectThreads rows at a time.
 struct GridCandidates {
   const int32_t* start;
   const float4* sorted;
   knn_grid::Shape s;
   int32_t lo[3], hi[3];
-  float rho2;
+  float rho2, slk;
   template <typename Fn>
-  __device__ void visit(const float q[3], int lane, Fn&& fn) const {
-    for (int32_t z = lo[2]; z <= hi[2]; ++z)
-      for (int32_t y = lo[1]; y <= hi[1]; ++y) {
-        const int32_t p0 = start[knn_grid::cell_id(s, lo[0], y, z)];
-        const int32_t p1 = start[knn_grid::cell_id(s, hi[0], y, z) + 1];
-        for (int32_t base = p0; base < p1; base += 32) {
-          const int32_t p = base + lane;
-          float4 v = make_float4(0.f, 0.f, 0.f, 0.f);
-          if (p < p1) v = sorted[p];
-          const float d = dist2(q, v.x, v.y, v.z);
-          fn(p < p1 && d <= rho2, make_key(d, __float_as_int(v.w)));
+  __device__ void visit(const float q[3], SelectShared& sh, Fn&& fn) const {
+    const int32_t ny = hi[1] - lo[1] + 1, rows = ny * (hi[2] - lo[2] + 1);
+    for (int32_t chunk = 0; chunk < rows; chunk += kSelectThreads) {
+      const int32_t j = chunk + threadIdx.x;
+      int32_t first = 0, len = 0;
+      if (j < rows) {
+        const int32_t y = lo[1] + j % ny, z = lo[2] + j / ny;
+        const float gy = knn_grid::slab_gap(s, 1, q[1], y, y, slk), gz = knn_grid::slab_gap(s, 2, q[2], z, z, slk);
+        const float gyz = gy * gy + gz * gz;
+        if (gyz <= rho2) {
+          const float half = sqrtf(rho2 - gyz) + slk;
+          const int32_t x0 = max(knn_grid::cell_coord(s, 0, q[0] - half), lo[0]);
+          const int32_t x1 = min(knn_grid::cell_coord(s, 0, q[0] + half), hi[0]);
+          first = start[knn_grid::cell_id(s, x0, y, z)];
+          len = max(start[knn_grid::cell_id(s, x1, y, z) + 1] - first, 0);
         }
       }
+      int32_t total;
+      const int32_t before = block_exclusive_scan(len, sh.scratch, total);
+      sh.row_slot[threadIdx.x] = first - before;
+      sh.row_end[threadIdx.x] = before + len;
+      __syncthreads();
+      for (int32_t base = 0; base < total; base += kSelectThreads) {
+        const int32_t t = base + threadIdx.x;
+        float4 v = make_float4(0.f, 0.f, 0.f, 0.f);
+        if (t < total) {
+          int32_t a = 0, b = kSelectThreads - 1;  // the first row ending after t
+          while (a < b) {
+            const int32_t mid = (a + b) / 2;
+            if (sh.row_end[mid] > t) b = mid; else a = mid + 1;
+          }
+          v = sorted[sh.row_slot[a] + t];
+        }
+        const float d = dist2(q, v.x, v.y, v.z);
+        fn(t < total && d <= rho2, make_key(d, __float_as_int(v.w)));
+      }
+      __syncthreads();  // the next chunk rewrites the row tables
+    }
   }
 };
 
 // Writes the k smallest candidate keys of one query (unsorted) into keys[0 .. min(k, count)).
 template <typename Candidates>
-__device__ void select_keys(const Candidates& cand, const float q[3], int64_t k, int32_t* hist,
+__device__ void select_keys(const Candidates& cand, const float q[3], int64_t k, SelectShared& sh,
                             int64_t* __restrict__ keys) {
+  static_assert(kSelectThreads == 256, "one radix bin per thread");
   const int lane = threadIdx.x & 31;
   uint64_t prefix = 0, mask = 0;
   int64_t remaining = k;
   for (int shift = 56; shift >= 0; shift -= 8) {
-    for (int b = lane; b < 256; b += 32) hist[b] = 0;
-    __syncwarp();
-    cand.visit(q, lane, [&](bool valid, uint64_t key) {
-      if (valid && (key & mask) == prefix) atomicAdd(&hist[(key >> shift) & 255], 1);
+    sh.hist[threadIdx.x] = 0;
+    __syncthreads();
+    cand.visit(q, sh, [&](bool valid, uint64_t key) {
+      // One shared atomic per distinct digit of the warp: the first digits are mostly equal.
+      const bool match = valid && (key & mask) == prefix;
+      const int digit = (int)((key >> shift) & 255);
+      const unsigned peers = __match_any_sync(0xffffffffu, match ? digit : 256 + lane);
+      if (match && lane == __ffs(peers) - 1) atomicAdd(&sh.hist[digit], __popc(peers));
     });
-    __syncwarp();
-    int32_t c[8], sum = 0;
-#pragma unroll
-    for (int j = 0; j < 8; ++j) { c[j] = hist[lane * 8 + j]; sum += c[j]; }
-    int64_t incl = sum;
-#pragma unroll
-    for (int o = 1; o < 32; o <<= 1) {
-      const int64_t v = __shfl_up_sync(0xffffffffu, incl, o);
-      if (lane >= o) incl += v;
-    }
-    const int64_t total = __shfl_sync(0xffffffffu, incl, 31);
-    __syncwarp();
+    __syncthreads();
+    const int32_t count = sh.hist[threadIdx.x];
+    int32_t total;
+    const int32_t excl = block_exclusive_scan(count, sh.scratch, total);
     if (shift == 56 && total <= remaining) break;  // at most k candidates: take them all
-    const int64_t excl = incl - sum;
-    const unsigned owner = __ballot_sync(0xffffffffu, excl < remaining && remaining <= incl);
-    const int src = __ffs(owner) - 1;
-    int digit = 0;
-    int64_t before = excl, in_bin = 0;
-    if (lane == src) {
-#pragma unroll
-      for (int j = 0; j < 8; ++j) {
-        if (in_bin == 0 && before + c[j] >= remaining) { digit = lane * 8 + j; in_bin = c[j]; }
-        else if (in_bin == 0) before += c[j];
-      }
+    if (excl < remaining && remaining <= (int64_t)excl + count) {  // the bin holding the k-th key
+      sh.digit = threadIdx.x;
+      sh.before = excl;
+      sh.in_bin = count;
     }
-    digit = __shfl_sync(0xffffffffu, digit, src);
-    before = __shfl_sync(0xffffffffu, before, src);
-    in_bin = __shfl_sync(0xffffffffu, in_bin, src);
-    remaining -= before;
-    prefix |= (uint64_t)digit << shift;
+    __syncthreads();
+    remaining -= sh.before;
+    prefix |= (uint64_t)sh.digit << shift;
     mask |= (uint64_t)255 << shift;
-    if (in_bin == remaining) break;  // every key with this prefix is in
+    const bool all_in = sh.in_bin == remaining;  // every key with this prefix is in
+    __syncthreads();
+    if (all_in) break;
   }
-  int64_t written = 0;
-  cand.visit(q, lane, [&](bool valid, uint64_t key) {
-    const bool take = valid && (key & mask) <= prefix;
-    const unsigned ballot = __ballot_sync(0xffffffffu, take);
-    if (take) keys[written + __popc(ballot & ((1u << lane) - 1u))] = (int64_t)key;
-    written += __popc(ballot);
+  if (threadIdx.x == 0) sh.count = 0;
+  __syncthreads();
+  cand.visit(q, sh, [&](bool valid, uint64_t key) {
+    if (valid && (key & mask) <= prefix) keys[atomicAdd(&sh.count, 1)] = (int64_t)key;
   });
+  __syncthreads();  // the shared state is reused by the tile's next query
 }
 
 template <typename scalar_t>
-__global__ void __launch_bounds__(32 * kWarpsPerBlock) select_large_k(
+__global__ void __launch_bounds__(kSelectThreads) select_large_k(
     const scalar_t* __restrict__ query, const scalar_t* __restrict__ ref, const Tile* __restrict__ tiles,
     const GridSegment* __restrict__ segs, const knn_grid::Shape* __restrict__ shapes,
     const int32_t* __restrict__ cell_start, const float4* __restrict__ sorted, bool grid, int64_t k,
     int64_t* __restrict__ keys) {
-  __shared__ int32_t hist[kWarpsPerBlock][256];
+  __shared__ SelectShared sh;
   const Tile t = tiles[blockIdx.x];
-  const int warp = threadIdx.x / 32, lane = threadIdx.x & 31;
-  const int64_t row = (int64_t)t.q0 + warp;
-  if (row >= t.q1) return;  // whole warps leave together
-  float q[3];
-  load_point(query, row, q);
-  if (!grid) {
-    select_keys(SegmentCandidates<scalar_t>{ref, t.a, t.b}, q, k, hist[warp], keys + row * k);
-    return;
-  }
-  GridCandidates cand;
-  cand.s = shapes[t.a];
-  cand.start = cell_start + segs[t.a].cell_base;
-  cand.sorted = sorted;
-  const knn_grid::Shape& s = cand.s;
-  const int32_t c[3] = {knn_grid::cell_coord(s, 0, q[0]), knn_grid::cell_coord(s, 1, q[1]),
-                        knn_grid::cell_coord(s, 2, q[2])};
-  const float slk = knn_grid::slack(s, q);
-  // Smallest cube of cells around the query's cell holding >= k points (or the whole grid).
-  int32_t r = 0;
-  for (;; ++r) {
-    const int32_t x0 = max(c[0] - r, 0), x1 = min(c[0] + r, s.dims[0] - 1);
-    const int32_t y0 = max(c[1] - r, 0), y1 = min(c[1] + r, s.dims[1] - 1);
-    const int32_t z0 = max(c[2] - r, 0), z1 = min(c[2] + r, s.dims[2] - 1);
-    const int32_t ny = y1 - y0 + 1, rows = ny * (z1 - z0 + 1);
-    int64_t count = 0;
-    for (int32_t j = lane; j < rows; j += 32) {
-      const int32_t y = y0 + j % ny, z = z0 + j / ny;
-      count += cand.start[knn_grid::cell_id(s, x1, y, z) + 1] - cand.start[knn_grid::cell_id(s, x0, y, z)];
+  for (int64_t row = t.q0; row < t.q1; ++row) {
+    float q[3];
+    load_point(query, row, q);
+    if (!grid) {
+      select_keys(SegmentCandidates<scalar_t>{ref, t.a, t.b}, q, k, sh, keys + row * k);
+      continue;
     }
-#pragma unroll
-    for (int o = 16; o > 0; o >>= 1) count += __shfl_xor_sync(0xffffffffu, count, o);
-    if (count >= k || knn_grid::cube_covers_grid(s, c, r)) break;
+    GridCandidates cand;
+    cand.s = shapes[t.a];
+    cand.start = cell_start + segs[t.a].cell_base;
+    cand.sorted = sorted;
+    const knn_grid::Shape& s = cand.s;
+    const int32_t c[3] = {knn_grid::cell_coord(s, 0, q[0]), knn_grid::cell_coord(s, 1, q[1]),
+                          knn_grid::cell_coord(s, 2, q[2])};
+    cand.slk = knn_grid::slack(s, q);
+    // Smallest cube of cells around the query's cell holding >= k points (or the whole grid).
+    int32_t r = 0;
+    for (;; ++r) {
+      const int32_t x0 = max(c[0] - r, 0), x1 = min(c[0] + r, s.dims[0] - 1);
+      const int32_t y0 = max(c[1] - r, 0), y1 = min(c[1] + r, s.dims[1] - 1);
+      const int32_t z0 = max(c[2] - r, 0), z1 = min(c[2] + r, s.dims[2] - 1);
+      const int32_t ny = y1 - y0 + 1, rows = ny * (z1 - z0 + 1);
+      int32_t count = 0, total;
+      for (int32_t j = threadIdx.x; j < rows; j += kSelectThreads) {
+        const int32_t y = y0 + j % ny, z = z0 + j / ny;
+        count += cand.start[knn_grid::cell_id(s, x1, y, z) + 1] - cand.start[knn_grid::cell_id(s, x0, y, z)];
+      }
+      block_exclusive_scan(count, sh.scratch, total);
+      if (total >= k || knn_grid::cube_covers_grid(s, c, r)) break;
+    }
+    // Its points lie within rho of the query (farthest corner of the cube, widened by the slack),
+    // so the k nearest do too; the candidates are the points within rho. The 1e-4 widening keeps
+    // every point that can be among the k nearest inside the trimmed rows despite rounding.
+    float rho2 = 0.f;
+    for (int a = 0; a < 3; ++a) {
+      const float lo = s.origin[a] + (float)max(c[a] - r, 0) * s.h - cand.slk;
+      const float hi = s.origin[a] + (float)(min(c[a] + r, s.dims[a] - 1) + 1) * s.h + cand.slk;
+      const float g = fmaxf(fabsf(q[a] - lo), fabsf(hi - q[a]));
+      rho2 += g * g;
+    }
+    rho2 *= 1.0001f;
+    const float rho = sqrtf(rho2) + cand.slk;
+    for (int a = 0; a < 3; ++a) {
+      cand.lo[a] = knn_grid::cell_coord(s, a, q[a] - rho);
+      cand.hi[a] = knn_grid::cell_coord(s, a, q[a] + rho);
+    }
+    cand.rho2 = rho2;
+    select_keys(cand, q, k, sh, keys + row * k);
   }
-  // Its points lie within rho of the query (farthest corner of the cube, widened by the slack),
-  // so the k nearest do too; the candidates are the points within rho.
-  float rho2 = 0.f;
-  for (int a = 0; a < 3; ++a) {
-    const float lo = s.origin[a] + (float)max(c[a] - r, 0) * s.h - slk;
-    const float hi = s.origin[a] + (float)(min(c[a] + r, s.dims[a] - 1) + 1) * s.h + slk;
-    const float g = fmaxf(fabsf(q[a] - lo), fabsf(hi - q[a]));
-    rho2 += g * g;
-  }
-  rho2 *= 1.0001f;
-  const float rho = sqrtf(rho2) + slk;
-  for (int a = 0; a < 3; ++a) {
-    cand.lo[a] = knn_grid::cell_coord(s, a, q[a] - rho);
-    cand.hi[a] = knn_grid::cell_coord(s, a, q[a] + rho);
-  }
-  cand.rho2 = rho2;
-  select_keys(cand, q, k, hist[warp], keys + row * k);
 }
 
 __global__ void decode_keys(const int64_t* __restrict__ keys, int64_t total, int64_t* __restrict__ idx,
@@ -475,7 +527,7 @@ Plan plan_packed(const at::Tensor& query_offsets, const at::Tensor& ref_offsets,
   const auto offsets = at::cat({query_offsets, ref_offsets}).cpu();
   const int32_t* qoff = offsets.data_ptr<int32_t>();
   const int32_t* roff = qoff + segments;
-  const int per_tile = k <= kSmallKMax ? kTileQueries : kWarpsPerBlock;
+  const int per_tile = queries_per_tile(k);
   std::vector<Tile> brute, gridq;
   std::vector<GridSegment> segs;
   Plan plan;
@@ -523,7 +575,7 @@ __global__ void uniform_plan(int32_t batch, int32_t m, int32_t n, int32_t tiles_
 
 Plan plan_uniform(int64_t batch, int64_t m, int64_t n, int64_t k, const at::Tensor& like, cudaStream_t stream) {
   Plan plan;
-  const int per_tile = k <= kSmallKMax ? kTileQueries : kWarpsPerBlock;
+  const int per_tile = queries_per_tile(k);
   const int64_t tiles_per_segment = (m + per_tile - 1) / per_tile, tiles = batch * tiles_per_segment;
   const bool grid = use_grid(n, k);
   const int64_t cells_per_grid = grid ? knn_grid::max_cells(n, knn_grid::points_per_cell_cuda(k)) + 1 : 0;
@@ -589,13 +641,13 @@ void run_plan(const Plan& plan, const at::Tensor& query, const at::Tensor& ref, 
     }
     auto keys = at::full({m, k}, kNoKey, idx.options());
     if (plan.num_brute) {
-      select_large_k<scalar_t><<<plan.num_brute, 32 * kWarpsPerBlock, 0, stream>>>(
+      select_large_k<scalar_t><<<plan.num_brute, kSelectThreads, 0, stream>>>(
           q, r, reinterpret_cast<const Tile*>(plan.brute_tiles.data_ptr<int32_t>()), seg_ptr, shape_ptr, start_ptr,
           sorted_ptr, false, k, keys.data_ptr<int64_t>());
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     }
     if (plan.num_grid_tiles) {
-      select_large_k<scalar_t><<<plan.num_grid_tiles, 32 * kWarpsPerBlock, 0, stream>>>(
+      select_large_k<scalar_t><<<plan.num_grid_tiles, kSelectThreads, 0, stream>>>(
           q, r, reinterpret_cast<const Tile*>(plan.grid_tiles.data_ptr<int32_t>()), seg_ptr, shape_ptr, start_ptr,
           sorted_ptr, true, k, keys.data_ptr<int64_t>());
       C10_CUDA_KERNEL_LAUNCH_CHECK();
