@@ -18,6 +18,13 @@ inline void check_batched_points(const at::Tensor& t, const char* name) {
   MSECNET_CHECK(t.is_contiguous(), name, " must be contiguous");
 }
 
+// knn_batched's (B, M, 3) queries against (B, N, 3) refs, on either backend.
+inline void check_batched_knn_clouds(const at::Tensor& query, const at::Tensor& ref) {
+  check_batched_points(query, "query");
+  check_batched_points(ref, "ref");
+  MSECNET_CHECK(query.size(0) == ref.size(0), "query has batch ", query.size(0), " but ref has batch ", ref.size(0));
+}
+
 inline void check_offsets(const at::Tensor& t, const char* name, const at::Tensor& like) {
   MSECNET_CHECK(t.dim() == 1 && t.scalar_type() == at::kInt, name, " must be a 1-D int32 tensor of cumulative ends");
   MSECNET_CHECK(t.device() == like.device(), name, " is on ", t.device(), " but the data is on ", like.device());

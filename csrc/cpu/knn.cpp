@@ -240,9 +240,7 @@ std::tuple<at::Tensor, at::Tensor> knn_cpu(const at::Tensor& query, const at::Te
 
 // Equal segments: the packed kernel with the offsets the sizes imply.
 std::tuple<at::Tensor, at::Tensor> knn_batched_cpu(const at::Tensor& query, const at::Tensor& ref, int64_t k) {
-  check_batched_points(query, "query");
-  check_batched_points(ref, "ref");
-  MSECNET_CHECK(query.size(0) == ref.size(0), "query has batch ", query.size(0), " but ref has batch ", ref.size(0));
+  check_batched_knn_clouds(query, ref);
   MSECNET_CHECK(query.numel() / 3 < INT32_MAX && ref.numel() / 3 < INT32_MAX, "knn takes fewer than 2^31 points");
   const auto ends = at::arange(1, query.size(0) + 1, query.options().dtype(at::kInt));
   return knn_cpu(query.view({-1, 3}), ends * (int32_t)query.size(1), ref.view({-1, 3}), ends * (int32_t)ref.size(1), k);

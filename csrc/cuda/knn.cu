@@ -695,9 +695,7 @@ std::tuple<at::Tensor, at::Tensor> knn_cuda(const at::Tensor& query, const at::T
 }
 
 std::tuple<at::Tensor, at::Tensor> knn_batched_cuda(const at::Tensor& query, const at::Tensor& ref, int64_t k) {
-  check_batched_points(query, "query");
-  check_batched_points(ref, "ref");
-  MSECNET_CHECK(query.size(0) == ref.size(0), "query has batch ", query.size(0), " but ref has batch ", ref.size(0));
+  check_batched_knn_clouds(query, ref);
   check_pair(query, ref, k);
   const c10::cuda::CUDAGuard guard(query.device());
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream().stream();
