@@ -11,7 +11,6 @@ import argparse
 import json
 import os
 import platform
-import subprocess
 import sys
 
 import numpy as np
@@ -22,6 +21,7 @@ from _timing import time_call  # noqa: E402
 
 from msecnet import ops  # noqa: E402
 from msecnet.ops import _checks  # noqa: E402
+from msecnet.training.checkpoint import git_commit  # noqa: E402
 
 B, N = 128, 700
 
@@ -241,12 +241,7 @@ def wrap_per_patch(peers):
 
 
 def machine_info(device):
-    commit = None
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                                cwd=os.path.dirname(os.path.abspath(__file__))).stdout.strip() or None
-    except OSError:
-        pass
+    commit = git_commit()
     cpu = platform.processor()
     try:
         with open("/proc/cpuinfo") as f:

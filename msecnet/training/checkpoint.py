@@ -117,8 +117,11 @@ def restore_rng_state(state):
 
 @functools.lru_cache(maxsize=1)
 def git_commit():
-    """The source commit (with '+dirty' for local changes); outside a git checkout (a copied tree on a
-    GPU machine) the MSECNET_COMMIT environment variable, else None."""
+    """The source commit: the MSECNET_COMMIT environment variable when set (a tree copied to a GPU
+    machine, whose own git state, if any, is stale), else git's HEAD with '+dirty' for local changes,
+    else None."""
+    if os.environ.get("MSECNET_COMMIT"):
+        return os.environ["MSECNET_COMMIT"]
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
@@ -126,7 +129,7 @@ def git_commit():
         dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
                                capture_output=True, text=True, timeout=10, check=True).stdout.strip()
     except (OSError, subprocess.SubprocessError):
-        return os.environ.get("MSECNET_COMMIT") or None
+        return None
     return commit + ("+dirty" if dirty else "") if commit else None
 
 
