@@ -50,12 +50,20 @@ step_suite() {
 }
 step_suite-bg() { mkdir -p data_cache && touch data_cache/suite.writing; step_suite & }
 # A resumable run of the specified protocol; TRAIN_MINUTES of it per call, then its state to $OUT.
+# A run carried as .carry/run_NAME.tar.xz (`tar cJf .carry/run_NAME.tar.xz -C training_runs NAME`,
+# see training_runs/README.md) is unpacked into .carry/NAME and continued; RESUME=1 refuses to start
+# from scratch when no checkpoint arrived (and stops the call's later steps).
 step_train() {
-  local run=runs/${RUN:-d512} resume=""
+  local name=${RUN:-d512} resume=""
+  local run=runs/$name
+  if [ ! -d "$run" ] && [ -d ".carry/$name" ]; then mkdir -p runs && cp -r ".carry/$name" "$run"; fi
   [ -f "$run/checkpoints/last/index.json" ] && resume=--resume
+  if [ "${RESUME:-0}" = 1 ] && [ -z "$resume" ]; then
+    echo "RESUME=1 but $run/checkpoints/last/index.json is missing: not training from scratch"; exit 1
+  fi
   while [ -f data_cache/suite.writing ]; do sleep 2; done
   python -m msecnet.cli train data_cache/suite --out "$run" $resume --d-fused "${D_FUSED:-512}" ${TRAIN_ARGS:-} \
-    --precision "${PRECISION:-tf32}" --device cuda --time-limit "${TRAIN_MINUTES:-6}" --checkpoint-minutes 3
+    --precision "${PRECISION:-tf32}" --device "${TRAIN_DEVICE:-cuda}" --time-limit "${TRAIN_MINUTES:-6}" --checkpoint-minutes 3
   cp "$run/log.jsonl" "$LOGS/${RUN:-d512}_log.jsonl"
   mkdir -p "$OUT/${RUN:-d512}_last" && cp "$run"/checkpoints/last/* "$OUT/${RUN:-d512}_last/"
 }
@@ -79,7 +87,7 @@ step_eval() {
       --out "$LOGS/eval_$name" > "$LOGS/eval_$name.log" 2>&1
     python -m msecnet.cli evaluate data_cache/pcpnet_genuine --method msecnet --weights "$weights" --device cuda \
       --out "$LOGS/eval_${name}_pcpnet" > "$LOGS/eval_${name}_pcpnet.log" 2>&1
-    tail -4 "$LOGS/eval_$name.log" "$LOGS/eval_${name}_pcpnet.log"
+    tail -n 4 "$LOGS/eval_$name.log" "$LOGS/eval_${name}_pcpnet.log"
   done
 }
 step_bench-infer() {
