@@ -73,18 +73,39 @@ class Selector {
   std::vector<Neighbour<scalar_t>> items_;
 };
 
+// Points in structure-of-arrays form, so distances to a run of them vectorize.
 template <typename scalar_t>
-inline scalar_t sq_dist(const scalar_t* q, const scalar_t* r) {
-  return sq_dist_cpu<scalar_t>(q[0] - r[0], q[1] - r[1], q[2] - r[2]);
+struct Coords {
+  std::vector<scalar_t> x, y, z;
+  void resize(int64_t n) { x.resize(n); y.resize(n); z.resize(n); }
+  void set(int64_t slot, const scalar_t* p) { x[slot] = p[0]; y[slot] = p[1]; z[slot] = p[2]; }
+};
+
+// Offers points first .. first + n - 1 of `c` (ref rows row_of(j)) to the selector: distances in
+// blocks computed branch-free (vectorized), then only those within the bound are offered.
+template <typename scalar_t, typename RowOf>
+inline void offer_run(const scalar_t* q, const Coords<scalar_t>& c, int64_t first, int64_t n, RowOf&& row_of,
+                      Selector<scalar_t>& sel) {
+  constexpr int64_t kBlock = 64;
+  scalar_t d[kBlock];
+  for (int64_t b = 0; b < n; b += kBlock) {
+    const int64_t len = std::min(kBlock, n - b);
+    const scalar_t* x = c.x.data() + first + b;
+    const scalar_t* y = c.y.data() + first + b;
+    const scalar_t* z = c.z.data() + first + b;
+    for (int64_t j = 0; j < len; ++j) d[j] = sq_dist_cpu<scalar_t>(q[0] - x[j], q[1] - y[j], q[2] - z[j]);
+    for (int64_t j = 0; j < len; ++j)
+      if (d[j] <= sel.bound()) sel.offer(d[j], row_of(first + b + j));
+  }
 }
 
-// One segment's ref points sorted by cell: the points of cell c are rows cell_start[c] ..
+// One segment's ref points sorted by cell: the points of cell c are slots cell_start[c] ..
 // cell_start[c + 1] - 1 of `xyz` / `row` (row = global ref row, ascending within a cell).
 template <typename scalar_t>
 struct Grid {
   knn_grid::Shape shape;
   std::vector<int64_t> cell_start;
-  std::vector<scalar_t> xyz;
+  Coords<scalar_t> xyz;
   std::vector<int64_t> row;
 
   Grid(const scalar_t* ref, int64_t begin, int64_t end, int64_t k) {
@@ -109,11 +130,11 @@ struct Grid {
     }
     for (int64_t c = 0; c < cells; ++c) cell_start[c + 1] += cell_start[c];
     std::vector<int64_t> fill(cell_start.begin(), cell_start.end() - 1);
-    xyz.resize(3 * n);
+    xyz.resize(n);
     row.resize(n);
     for (int64_t p = 0; p < n; ++p) {
       const int64_t slot = fill[cell[p]]++;
-      for (int a = 0; a < 3; ++a) xyz[3 * slot + a] = ref[3 * (begin + p) + a];
+      xyz.set(slot, ref + 3 * (begin + p));
       row[slot] = begin + p;
     }
   }
@@ -142,10 +163,8 @@ struct Grid {
             const float gx = knn_grid::slab_gap(s, 0, qf[0], x, x, slk);
             if ((scalar_t)(gyz + gx * gx) > sel.bound()) continue;
             const int64_t cell = knn_grid::cell_id(s, x, y, z);
-            for (int64_t p = cell_start[cell]; p < cell_start[cell + 1]; ++p) {
-              const scalar_t d = sq_dist(q, &xyz[3 * p]);
-              if (d <= sel.bound()) sel.offer(d, row[p]);
-            }
+            offer_run(q, xyz, cell_start[cell], cell_start[cell + 1] - cell_start[cell],
+                      [&](int64_t slot) { return row[slot]; }, sel);
           }
         }
       }
@@ -169,28 +188,38 @@ void knn_kernel(const at::Tensor& query, const int32_t* qoff, const at::Tensor& 
   const int64_t m = query.size(0);
 
   // Brute-force segments: one pass over all query rows (grid segments' rows are skipped here).
-  at::parallel_for(0, m, 64, [&](int64_t begin, int64_t end) {
-    Selector<scalar_t> sel(k);
-    int64_t s = segment_of(qoff, segments, begin);
-    for (int64_t i = begin; i < end; ++i) {
-      while (qoff[s] <= i) ++s;
-      const int64_t r0 = segment_begin(roff, s), r1 = roff[s];
-      if (r0 == r1 || use_grid(r1 - r0, k)) continue;
-      sel.reset();
-      for (int64_t j = r0; j < r1; ++j) {
-        const scalar_t d = sq_dist(q + 3 * i, r + 3 * j);
-        if (d <= sel.bound()) sel.offer(d, j);
-      }
-      sel.write(out_idx + i * k, out_dist + i * k);
-    }
-  });
-
+  std::vector<int64_t> grid_segments;
+  bool any_brute = false;
   for (int64_t s = 0; s < segments; ++s) {
+    const int64_t n = roff[s] - segment_begin(roff, s);
+    if (qoff[s] == segment_begin(qoff, s) || n == 0) continue;
+    if (use_grid(n, k)) grid_segments.push_back(s);
+    else any_brute = true;
+  }
+  if (any_brute) {
+    Coords<scalar_t> refs;
+    refs.resize(ref.size(0));
+    for (int64_t j = 0; j < ref.size(0); ++j) refs.set(j, r + 3 * j);
+    at::parallel_for(0, m, 64, [&](int64_t begin, int64_t end) {
+      Selector<scalar_t> sel(k);
+      int64_t s = segment_of(qoff, segments, begin);
+      for (int64_t i = begin; i < end; ++i) {
+        while (qoff[s] <= i) ++s;
+        const int64_t r0 = segment_begin(roff, s), r1 = roff[s];
+        if (r0 == r1 || use_grid(r1 - r0, k)) continue;
+        sel.reset();
+        offer_run(q + 3 * i, refs, r0, r1 - r0, [](int64_t j) { return j; }, sel);
+        sel.write(out_idx + i * k, out_dist + i * k);
+      }
+    });
+  }
+
+  // Grid segments: each builds its grid, then searches its queries. Many segments (the model's
+  // patches) run a segment per task; a few large ones (one cloud) split their queries instead.
+  auto search_segment = [&](int64_t s) {
     const int64_t q0 = segment_begin(qoff, s), q1 = qoff[s];
-    const int64_t r0 = segment_begin(roff, s), r1 = roff[s];
-    if (q0 == q1 || !use_grid(r1 - r0, k)) continue;
-    const Grid<scalar_t> grid(r, r0, r1, k);
-    at::parallel_for(q0, q1, 64, [&](int64_t begin, int64_t end) {
+    const Grid<scalar_t> grid(r, segment_begin(roff, s), roff[s], k);
+    at::parallel_for(q0, q1, 64, [&](int64_t begin, int64_t end) {  // inline inside a parallel region
       Selector<scalar_t> sel(k);
       for (int64_t i = begin; i < end; ++i) {
         sel.reset();
@@ -198,6 +227,14 @@ void knn_kernel(const at::Tensor& query, const int32_t* qoff, const at::Tensor& 
         sel.write(out_idx + i * k, out_dist + i * k);
       }
     });
+  };
+  const int64_t num_grids = (int64_t)grid_segments.size();
+  if (num_grids >= 2 * at::get_num_threads()) {
+    at::parallel_for(0, num_grids, 1, [&](int64_t begin, int64_t end) {
+      for (int64_t g = begin; g < end; ++g) search_segment(grid_segments[g]);
+    });
+  } else {
+    for (int64_t s : grid_segments) search_segment(s);
   }
 }
 
