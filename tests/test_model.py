@@ -119,12 +119,21 @@ def _plain_pnconv(conv, x, nb):
 
 
 @pytest.mark.parametrize("c_in", [0, 5])
-def test_hoisted_pnconv_equals_the_plain_layer(c_in):
+@pytest.mark.parametrize("mode,chunk_values", [("train", None), ("eval", 1 << 20), ("eval", 7 * 6 * 11)])
+def test_hoisted_pnconv_equals_the_plain_layer(c_in, mode, chunk_values, monkeypatch):
+    """Training mode, and eval mode with folded BatchNorms, in one CPU chunk or in chunks of 11
+    centres (60 = 5 x 11 + 5: a ragged last chunk)."""
+    from msecnet.model import layers
+    if chunk_values:
+        monkeypatch.setattr(layers, "_CPU_CHUNK_VALUES", chunk_values)
     torch.manual_seed(2)
     xyz = _patches(2, 30, seed=2, dtype=torch.float64)
     nb = neighbourhood(xyz, xyz, knn_rows(xyz, xyz, 7)[0])
     conv = PNConv(c_in, 6).double()
     x = torch.randn(60, c_in, dtype=torch.float64) if c_in else None
+    if mode == "eval":
+        conv(x, nb)  # one training pass moves the BatchNorms' running statistics off their init
+        conv.eval()
     torch.testing.assert_close(conv(x, nb), _plain_pnconv(conv, x, nb))
 
 

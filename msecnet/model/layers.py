@@ -15,6 +15,8 @@ from msecnet import ops
 
 # Neighbourhoods whose points all coincide have a zero radius: their offsets are defined as zero.
 _RADIUS_EPS = 1e-12
+# Eval-mode PN-conv on the CPU works on about this many (centre, neighbour, channel) values at once.
+_CPU_CHUNK_VALUES = 1 << 20
 
 
 class Neighbourhood(NamedTuple):
@@ -104,20 +106,35 @@ class PNConv(nn.Module):
     def forward(self, x, nb):
         """x: (n, c_in) rows that nb.idx points into, or None for the offsets-only first layer."""
         weight, bias = self.first.weight, self.first.bias
-        if not self.training:
-            weight, bias = fold_batchnorm(weight, bias, self.bn1)
+        if self.training:
+            return self._pool(x, nb, weight, bias)
+        weight, bias = fold_batchnorm(weight, bias, self.bn1)
+        second = fold_batchnorm(self.second.weight, self.second.bias, self.bn2)
+        if nb.idx.device.type != "cpu":
+            return self._pool(x, nb, weight, bias, second)
+        # On the CPU the (m, k, c) rows of a whole batch are ~1 GB at the MSEC stream's width: made
+        # and reduced a few hundred centres at a time they stay in cache (several times faster).
+        g = None if x is None else F.linear(x, weight[:, 3:], bias)
+        step = max(1, _CPU_CHUNK_VALUES // (nb.idx.shape[1] * weight.shape[0]))
+        return torch.cat([self._pool(g, Neighbourhood(nb.idx[i:i + step], nb.offset[i:i + step]), weight, bias,
+                                     second, hoisted=True)
+                          for i in range(0, nb.idx.shape[0], step)])
+
+    def _pool(self, x, nb, weight, bias, second=None, hoisted=False):
+        """max_j of the two layers; `second` = the folded (weight, bias) of the eval-mode second
+        layer (None in training); `hoisted`: x already holds W_f x + b (or is None)."""
         w_offset = weight[:, :3]
         if x is None:
             h = F.linear(nb.offset, w_offset, bias)
         else:
-            g = F.linear(x, weight[:, 3:], bias)
+            g = x if hoisted else F.linear(x, weight[:, 3:], bias)
             h = ops.gather_offset_linear(g, nb.idx, nb.offset.to(g.dtype), w_offset.to(g.dtype))
         m, k, c = h.shape
         h = h.reshape(m * k, c)
-        if self.training:
+        if second is None:
             h = self.bn2(self.second(F.relu(self.bn1(h), inplace=True)))
         else:
-            h = F.linear(F.relu(h, inplace=True), *fold_batchnorm(self.second.weight, self.second.bias, self.bn2))
+            h = F.linear(F.relu(h, inplace=True), *second)
         # max_j relu(h_j) = relu(max_j h_j): the last ReLU runs on k times fewer values.
         return F.relu(h.view(m, k, c).amax(1))
 
