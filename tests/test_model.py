@@ -7,7 +7,7 @@ import torch.nn.functional as F
 
 from msecnet import ops
 from msecnet.model import MSECNet, MSECNetConfig, normal_loss
-from msecnet.model.layers import EdgeConv, PNConv, knn_rows, neighbourhood
+from msecnet.model.layers import EdgeConv, Neighbourhood, PNConv, knn_rows, neighbourhood
 from msecnet.ops import _lib
 
 _NATIVE_OPS = ("fps", "knn", "interpolate", "interpolate_backward", "edge_relu_mean", "edge_relu_mean_backward",
@@ -135,6 +135,14 @@ def test_hoisted_pnconv_equals_the_plain_layer(c_in, mode, chunk_values, monkeyp
         conv(x, nb)  # one training pass moves the BatchNorms' running statistics off their init
         conv.eval()
     torch.testing.assert_close(conv(x, nb), _plain_pnconv(conv, x, nb))
+
+
+@pytest.mark.parametrize("c_in", [0, 5])
+def test_pnconv_without_centres(c_in):
+    conv = PNConv(c_in, 6).eval()
+    nb = Neighbourhood(torch.zeros(0, 7, dtype=torch.int64), torch.zeros(0, 7, 3))
+    x = torch.randn(4, c_in) if c_in else None
+    assert conv(x, nb).shape == (0, 6)
 
 
 def test_hoisted_edgeconv_equals_the_plain_layer():

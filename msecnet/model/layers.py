@@ -115,7 +115,9 @@ class PNConv(nn.Module):
         # On the CPU the (m, k, c) rows of a whole batch are ~1 GB at the MSEC stream's width: made
         # and reduced a few hundred centres at a time they stay in cache (several times faster).
         g = None if x is None else F.linear(x, weight[:, 3:], bias)
-        step = max(1, _CPU_CHUNK_VALUES // (nb.idx.shape[1] * weight.shape[0]))
+        step = max(1, _CPU_CHUNK_VALUES // max(1, nb.idx.shape[1] * weight.shape[0]))
+        if nb.idx.shape[0] <= step:  # one chunk (or no centres at all)
+            return self._pool(g, nb, weight, bias, second, hoisted=True)
         return torch.cat([self._pool(g, Neighbourhood(nb.idx[i:i + step], nb.offset[i:i + step]), weight, bias,
                                      second, hoisted=True)
                           for i in range(0, nb.idx.shape[0], step)])
