@@ -29,7 +29,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _timing import write_profile  # noqa: E402
 
 from msecnet import io, ops
-from msecnet.inference import PRECISIONS, estimate_normals
+from msecnet.inference import PRECISIONS, estimate_normals, graphs
 from msecnet.model import MSECNet
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -189,19 +189,21 @@ def main(argv=None):
         for precision in precisions:
             for backend in backends:
                 repeats = args.repeats if backend == "native" else args.reference_repeats
+                if device.type == "cuda":  # each row's peak counts its own CUDA graph, not an earlier row's
+                    graphs.clear_cache()
+                    torch.cuda.empty_cache()
+                    torch.cuda.reset_peak_memory_stats(device)
                 if backend == "native":
                     write_profile(args.profile, f"estimate_normals d_fused={d} {precision}, {len(points)} points",
                                   lambda: estimate_normals(points, model=model, device=device, precision=precision,
                                                            progress=False, batch_size=args.batch_size), device)
-                if device.type == "cuda":
-                    torch.cuda.reset_peak_memory_stats(device)
                 with ops.use_backend(backend):
                     total, stages, _ = time_config(points, model, device, precision, args.batch_size,
                                                    min(args.warmup, repeats), repeats)
                 results["runs"].append({"d_fused": d, "precision": precision, "backend": backend,
                                         "end_to_end_s": total, **{s + "_s": v for s, v in stages.items()}})
-                if device.type == "cuda":
-                    results["runs"][-1]["peak_gpu_gb"] = round(torch.cuda.max_memory_allocated(device) / 2**30, 2)
+                if device.type == "cuda":  # reserved: a graph's activations live in its private pool
+                    results["runs"][-1]["peak_gpu_gb"] = round(torch.cuda.max_memory_reserved(device) / 2**30, 2)
                 print(f"  d_fused={d} {precision} {backend}: {total * 1e3:.1f} ms", file=sys.stderr)
     if not args.no_accuracy and len(precisions) > 1:
         model, label = load_accuracy_model(args.weights, args.accuracy_d_fused, device)
