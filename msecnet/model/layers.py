@@ -106,30 +106,26 @@ class PNConv(nn.Module):
     def forward(self, x, nb):
         """x: (n, c_in) rows that nb.idx points into, or None for the offsets-only first layer."""
         weight, bias = self.first.weight, self.first.bias
-        if self.training:
-            return self._pool(x, nb, weight, bias)
-        weight, bias = fold_batchnorm(weight, bias, self.bn1)
-        second = fold_batchnorm(self.second.weight, self.second.bias, self.bn2)
-        if nb.idx.device.type != "cpu":
-            return self._pool(x, nb, weight, bias, second)
+        second = None  # the eval-mode second layer, folded with its BatchNorm
+        if not self.training:
+            weight, bias = fold_batchnorm(weight, bias, self.bn1)
+            second = fold_batchnorm(self.second.weight, self.second.bias, self.bn2)
+        g = None if x is None else F.linear(x, weight[:, 3:], bias)  # the hoisted product, once per point
+        step = max(1, _CPU_CHUNK_VALUES // max(1, nb.idx.shape[1] * weight.shape[0]))
+        if self.training or nb.idx.device.type != "cpu" or nb.idx.shape[0] <= step:
+            return self._pool(g, nb, weight, bias, second)
         # On the CPU the (m, k, c) rows of a whole batch are ~1 GB at the MSEC stream's width: made
         # and reduced a few hundred centres at a time they stay in cache (several times faster).
-        g = None if x is None else F.linear(x, weight[:, 3:], bias)
-        step = max(1, _CPU_CHUNK_VALUES // max(1, nb.idx.shape[1] * weight.shape[0]))
-        if nb.idx.shape[0] <= step:  # one chunk (or no centres at all)
-            return self._pool(g, nb, weight, bias, second, hoisted=True)
-        return torch.cat([self._pool(g, Neighbourhood(nb.idx[i:i + step], nb.offset[i:i + step]), weight, bias,
-                                     second, hoisted=True)
+        return torch.cat([self._pool(g, Neighbourhood(nb.idx[i:i + step], nb.offset[i:i + step]), weight, bias, second)
                           for i in range(0, nb.idx.shape[0], step)])
 
-    def _pool(self, x, nb, weight, bias, second=None, hoisted=False):
-        """max_j of the two layers; `second` = the folded (weight, bias) of the eval-mode second
-        layer (None in training); `hoisted`: x already holds W_f x + b (or is None)."""
+    def _pool(self, g, nb, weight, bias, second):
+        """max_j of the two layers, given g = W_f x + b per point (None for the offsets-only layer)
+        and `second` = the folded eval-mode second layer (None in training)."""
         w_offset = weight[:, :3]
-        if x is None:
+        if g is None:
             h = F.linear(nb.offset, w_offset, bias)
         else:
-            g = x if hoisted else F.linear(x, weight[:, 3:], bias)
             h = ops.gather_offset_linear(g, nb.idx, nb.offset.to(g.dtype), w_offset.to(g.dtype))
         m, k, c = h.shape
         h = h.reshape(m * k, c)
