@@ -27,16 +27,19 @@ step_build() {
   python -c "import msecnet.ops as o; assert o.has_cuda_kernels(), 'no CUDA kernels in the build'"
 }
 step_tests() {
-  # The full log goes to $LOGS: the reply keeps only the tail.
-  (cd tests && python -m pytest -q -rfEs -p no:cacheprovider "${TEST_FILES[@]}" > "$LOGS/tests.log" 2>&1; \
-   grep -E "^(FAILED|ERROR)|passed|failed" "$LOGS/tests.log" | tail -30)
+  # The full log goes to $LOGS: the reply keeps only the tail. STOP_ON_FAIL=1 makes a failure stop
+  # the call's later steps (a kernel under test must pass before anything trains on it).
+  (cd tests && python -m pytest -q -rfEs -p no:cacheprovider "${TEST_FILES[@]}" > "$LOGS/tests.log" 2>&1)
+  local rc=$?
+  grep -E "^(FAILED|ERROR)|passed|failed" "$LOGS/tests.log" | tail -30
+  if [ "${STOP_ON_FAIL:-0}" = 1 ] && [ $rc != 0 ]; then echo "tests failed (exit $rc): stopping"; exit 1; fi
 }
 step_memcheck() {
   (cd tests && timeout ${MEMCHECK_SECONDS:-150} compute-sanitizer --tool memcheck --error-exitcode 9 python -m pytest -q -rfE -p no:cacheprovider \
      -k "cuda" test_ops_fps.py test_ops_knn.py test_ops_interpolate.py test_ops_aggregate.py > "$LOGS/memcheck.log" 2>&1; \
    echo "memcheck exit $?"; grep -E "^(FAILED|ERROR)|passed|failed|ERROR SUMMARY" "$LOGS/memcheck.log" | tail -20)
 }
-step_bench-ops() { python benchmarks/bench_ops.py --device cuda --json "$LOGS/bench_ops_cuda.json"; }
+step_bench-ops() { python benchmarks/bench_ops.py --device cuda ${BENCH_OPS_ARGS:-} --json "$LOGS/bench_ops_cuda${BENCH_TAG:-}.json"; }
 step_bench-train() {
   python benchmarks/bench_train.py --backend native --iters 15 --json "$LOGS/bench_train.json" --profile "$LOGS/profile_train.txt"
   python benchmarks/bench_train.py --backend reference --d-fused 512 --precision fp32 --warmup 1 --iters 2 \
@@ -107,5 +110,8 @@ step_bench-infer-ref() {
 
 TEST_FILES=(${TEST_FILES:-test_ops_fps.py test_ops_knn.py test_ops_interpolate.py test_ops_aggregate.py test_compat_pointops.py test_model.py test_inference.py test_baselines.py})
 pack() { tar czf "$OUT/logs.tgz" -C "$LOGS" .; }
+# A step that exits stops the steps after it, and the script exits with its status.
 for s in "$@"; do log "step $s"; "step_$s"; pack; done 2>&1 | tee -a "$LOGS/run.log"
-log done; pack
+rc=${PIPESTATUS[0]}
+log "done (exit $rc)"; pack
+exit $rc
