@@ -128,9 +128,21 @@ __global__ void __launch_bounds__(kTileQueries) brute_small_k(const scalar_t* __
     }
     __syncthreads();
     if (active) {
-      for (int j = 0; j < n; ++j) {
-        const float d = dist2(q, sx[j], sy[j], sz[j]);
-        if (d <= list.bound()) list.offer(d, c0 + j);
+      // Candidates 32 at a time: a mask of those within the bound first, then only those are
+      // offered. A warp then pays for as many insertions as its busiest lane takes in the run,
+      // not for every candidate that any of its 32 lanes takes (nearly all of them early on).
+      for (int j0 = 0; j0 < n; j0 += 32) {
+        const int len = min(32, n - j0);
+        const float bound = list.bound();
+        unsigned take = 0;
+#pragma unroll 8
+        for (int t = 0; t < len; ++t) take |= (unsigned)(dist2(q, sx[j0 + t], sy[j0 + t], sz[j0 + t]) <= bound) << t;
+        while (take) {
+          const int j = j0 + __ffs(take) - 1;
+          take &= take - 1;
+          const float d = dist2(q, sx[j], sy[j], sz[j]);
+          if (d <= list.bound()) list.offer(d, c0 + j);
+        }
       }
     }
   }
