@@ -89,7 +89,9 @@ def _fps_vectorised(points, m, start):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16, torch.float64])
-@pytest.mark.parametrize("sizes", [[700] * 9, [3, 5000, 129, 1], [70000]])
+# [70000] and the last case run the cluster kernel on Hopper (segments beyond one block); 150 000
+# points overflow a 16-block cluster's registers, so its blocks stream their tails.
+@pytest.mark.parametrize("sizes", [[700] * 9, [3, 5000, 129, 1], [70000], [9000, 20000, 150000]])
 def test_cuda_equals_cpu(seed, dtype, sizes):
     if not (torch.cuda.is_available() and has_cuda_kernels()):
         pytest.skip("needs a GPU and the CUDA kernels")
@@ -100,6 +102,19 @@ def test_cuda_equals_cpu(seed, dtype, sizes):
     got = fps(points.cuda(), off.cuda(), soff.cuda(), start=0, total_samples=sum(counts))
     torch.cuda.synchronize()
     assert torch.equal(got.cpu(), want)
+
+
+def test_cuda_unmet_requests_get_minus_one_rows(seed):
+    """On CUDA nothing validates the offsets' values (that would cost a sync): a large segment that
+    asks for more samples than it has gets -1 rows, as do rows past the last segment's samples."""
+    if not (torch.cuda.is_available() and has_cuda_kernels()):
+        pytest.skip("needs a GPU and the CUDA kernels")
+    points, off, _ = _packed([20000, 20000], [1, 1], "cpu")
+    soff = _offsets([100, 30000], "cpu")
+    got = fps(points.cuda(), off.cuda(), soff.cuda(), start=0, total_samples=30100).cpu()
+    want = fps(points[:20000], off[:1], soff[:1], start=0)
+    assert torch.equal(got[:100], want)
+    assert (got[100:] == -1).all()
 
 
 def test_cuda_runs_on_current_stream_and_device():

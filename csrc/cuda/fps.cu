@@ -1,4 +1,5 @@
-// Farthest point sampling on CUDA: one thread block per segment, one barrier per round.
+// Farthest point sampling on CUDA: one thread block per segment, one barrier per round; on Hopper,
+// segments larger than one block holds get a thread-block cluster each (see fps_cluster_kernel).
 //
 // The first THREADS * PPT points of a segment live in registers (running distance included) with
 // their coordinates mirrored in shared memory, from where every thread reads the new sample in a
@@ -18,10 +19,12 @@
 #include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAGuard.h>
 #include <c10/cuda/CUDAStream.h>
+#include <cooperative_groups.h>
 #include <torch/library.h>
 
 #include <climits>
 #include <limits>
+#include <type_traits>
 
 #include "common.h"
 
@@ -50,6 +53,104 @@ __device__ __forceinline__ void warp_argmax(acc_t& d, int& i) {
   }
 }
 
+// The part of out that segment s owns. With `fill`, threads tid = 0, stride, ... write -1 to the rows
+// it cannot fill (a request that cannot be met) and, for the last segment, to the rows past its end;
+// rows = 0 means there is nothing left to sample. Every offset is an int32, so int holds all of these.
+struct Segment {
+  int begin, n, rows;
+  int64_t* out;
+};
+__device__ __forceinline__ Segment plan_segment(int64_t s, int64_t num_points, const int32_t* __restrict__ offsets,
+                                                const int32_t* __restrict__ sample_offsets, int64_t num_segments,
+                                                int64_t total_samples, int start, int64_t* __restrict__ out, bool fill,
+                                                int tid, int stride) {
+  const int begin = static_cast<int>(segment_begin(offsets, s)), end = offsets[s];
+  const int sbegin = static_cast<int>(segment_begin(sample_offsets, s)), send = sample_offsets[s];
+  if (fill && s == num_segments - 1)
+    for (int64_t r = static_cast<int64_t>(send > 0 ? send : 0) + tid; r < total_samples; r += stride) out[r] = -1;
+  // The rows of out this segment owns, clipped to out.
+  const int lo = sbegin > 0 ? sbegin : 0, hi = send < total_samples ? send : static_cast<int>(total_samples);
+  if (hi <= lo) return {begin, 0, 0, out};
+  const int rows = hi - lo;
+  int64_t* seg_out = out + lo;
+  if (sbegin < 0 || begin < 0 || end > num_points || send - sbegin > end - begin || start >= end - begin) {
+    if (fill)
+      for (int r = tid; r < rows; r += stride) seg_out[r] = -1;
+    return {begin, 0, 0, out};
+  }
+  return {begin, end - begin, rows, seg_out};
+}
+
+// A thread's share of a range [base, limit) of segment rows: rows base + tid + j * THREADS, in
+// registers for j < PPT (coordinates mirrored to shared memory, indexed from base), the rest
+// streamed from global memory each round with their running distances in global scratch.
+template <typename scalar_t, typename acc_t, int THREADS, int PPT>
+struct ThreadPoints {
+  static constexpr int CAP = THREADS * PPT;
+  acc_t x[PPT], y[PPT], z[PPT], d[PPT];
+  const scalar_t* p;  // the segment's coordinates
+  acc_t* tail_dist;   // the segment's scratch distances
+  int base, limit, tid;
+
+  __device__ void load(acc_t* sx, acc_t* sy, acc_t* sz) {
+#pragma unroll
+    for (int j = 0; j < PPT; ++j) {
+      const int i = base + tid + j * THREADS;
+      if (i < limit) {
+        x[j] = static_cast<acc_t>(p[3 * i]), y[j] = static_cast<acc_t>(p[3 * i + 1]), z[j] = static_cast<acc_t>(p[3 * i + 2]);
+        sx[i - base] = x[j], sy[i - base] = y[j], sz[i - base] = z[j];
+        d[j] = std::numeric_limits<acc_t>::infinity();
+      } else {
+        x[j] = y[j] = z[j] = 0;
+        d[j] = -1;  // below every real distance: never wins
+      }
+    }
+    for (int i = base + CAP + tid; i < limit; i += THREADS) tail_dist[i] = std::numeric_limits<acc_t>::infinity();
+  }
+
+  // Coordinates of row i of the range (resident rows from shared memory).
+  __device__ void coords(int i, const acc_t* sx, const acc_t* sy, const acc_t* sz, acc_t& cx, acc_t& cy, acc_t& cz) const {
+    if (i - base < CAP) {
+      cx = sx[i - base], cy = sy[i - base], cz = sz[i - base];
+    } else {
+      cx = static_cast<acc_t>(p[3 * i]), cy = static_cast<acc_t>(p[3 * i + 1]), cz = static_cast<acc_t>(p[3 * i + 2]);
+    }
+  }
+
+  // Fold the new sample into the running distances; the farthest row (ties to the lowest: each
+  // thread visits its rows in increasing order and keeps the first of equals), or (-1, INT_MAX).
+  __device__ void fold(acc_t cx, acc_t cy, acc_t cz, acc_t& bd, int& bi) {
+    bd = -1;
+    bi = INT_MAX;
+#pragma unroll
+    for (int j = 0; j < PPT; ++j) {
+      d[j] = min_of(d[j], sq_dist_rn(sub_rn(x[j], cx), sub_rn(y[j], cy), sub_rn(z[j], cz)));
+      if (d[j] > bd) bd = d[j], bi = base + tid + j * THREADS;
+    }
+    for (int i = base + CAP + tid; i < limit; i += THREADS) {
+      const acc_t dx = sub_rn(static_cast<acc_t>(p[3 * i]), cx), dy = sub_rn(static_cast<acc_t>(p[3 * i + 1]), cy),
+                  dz = sub_rn(static_cast<acc_t>(p[3 * i + 2]), cz);
+      const acc_t di = min_of(tail_dist[i], sq_dist_rn(dx, dy, dz));
+      tail_dist[i] = di;
+      if (di > bd) bd = di, bi = i;
+    }
+  }
+};
+
+// Block-wide argmax of every thread's (bd, bi): warp reduction, one write per warp to the round's
+// half of a double-buffered shared array, one barrier, and a second warp reduction done
+// redundantly by every warp, so the next round can start without another barrier.
+template <typename acc_t, int WARPS>
+__device__ __forceinline__ void block_argmax(acc_t& bd, int& bi, acc_t (*red_d)[WARPS], int (*red_i)[WARPS], int buf) {
+  const int lane = threadIdx.x % 32, warp = threadIdx.x / 32;
+  warp_argmax(bd, bi);
+  if (lane == 0) red_d[buf][warp] = bd, red_i[buf][warp] = bi;
+  __syncthreads();
+  bd = lane < WARPS ? red_d[buf][lane] : acc_t(-1);
+  bi = lane < WARPS ? red_i[buf][lane] : INT_MAX;
+  warp_argmax(bd, bi);
+}
+
 template <typename scalar_t, typename acc_t, int THREADS, int PPT>
 __global__ void __launch_bounds__(THREADS)
     fps_kernel(const scalar_t* __restrict__ points, int64_t num_points, const int32_t* __restrict__ offsets,
@@ -64,76 +165,96 @@ __global__ void __launch_bounds__(THREADS)
   __shared__ acc_t red_d[2][WARPS];
   __shared__ int red_i[2][WARPS];
 
-  const int64_t s = blockIdx.x;
-  const int tid = threadIdx.x, lane = tid % 32, warp = tid / 32;
-  // Every offset is an int32, so int holds all of these (total_samples is clipped to send first).
-  const int begin = static_cast<int>(segment_begin(offsets, s)), end = offsets[s];
-  const int sbegin = static_cast<int>(segment_begin(sample_offsets, s)), send = sample_offsets[s];
-  if (s == num_segments - 1)
-    for (int64_t r = static_cast<int64_t>(send > 0 ? send : 0) + tid; r < total_samples; r += THREADS) out[r] = -1;
-  // The rows of out this segment owns, clipped to out.
-  const int lo = sbegin > 0 ? sbegin : 0, hi = send < total_samples ? send : static_cast<int>(total_samples);
-  if (hi <= lo) return;
-  const int rows = hi - lo;
-  int64_t* seg_out = out + lo;
-  if (sbegin < 0 || begin < 0 || end > num_points || send - sbegin > end - begin || start >= end - begin) {
-    for (int r = tid; r < rows; r += THREADS) seg_out[r] = -1;
-    return;
-  }
-  const int n = end - begin;
-
-  const scalar_t* p = points + 3 * static_cast<int64_t>(begin);
-  acc_t* tail_dist = scratch + begin;  // rows >= CAP
-  acc_t x[PPT], y[PPT], z[PPT], d[PPT];
-#pragma unroll
-  for (int j = 0; j < PPT; ++j) {
-    const int i = tid + j * THREADS;
-    if (i < n) {
-      x[j] = static_cast<acc_t>(p[3 * i]), y[j] = static_cast<acc_t>(p[3 * i + 1]), z[j] = static_cast<acc_t>(p[3 * i + 2]);
-      sx[i] = x[j], sy[i] = y[j], sz[i] = z[j];
-      d[j] = std::numeric_limits<acc_t>::infinity();
-    } else {
-      x[j] = y[j] = z[j] = 0;
-      d[j] = -1;  // below every real distance: never wins
-    }
-  }
-  for (int i = CAP + tid; i < n; i += THREADS) tail_dist[i] = std::numeric_limits<acc_t>::infinity();
+  const int tid = threadIdx.x;
+  const Segment seg = plan_segment(blockIdx.x, num_points, offsets, sample_offsets, num_segments, total_samples,
+                                   start, out, true, tid, THREADS);
+  if (seg.rows == 0) return;
+  const scalar_t* p = points + 3 * static_cast<int64_t>(seg.begin);
+  ThreadPoints<scalar_t, acc_t, THREADS, PPT> pts{{}, {}, {}, {}, p, scratch + seg.begin, 0, seg.n, tid};
+  pts.load(sx, sy, sz);
   __syncthreads();
 
   int cur = start;
   for (int r = 0;; ++r) {
-    if (tid == 0) seg_out[r] = begin + cur;
-    if (r + 1 >= rows) break;
-    acc_t cx, cy, cz;
-    if (cur < CAP) {
-      cx = sx[cur], cy = sy[cur], cz = sz[cur];
-    } else {
-      cx = static_cast<acc_t>(p[3 * cur]), cy = static_cast<acc_t>(p[3 * cur + 1]), cz = static_cast<acc_t>(p[3 * cur + 2]);
-    }
-    // Each thread visits its points in increasing index order, so a strict > keeps the lowest.
-    acc_t bd = -1;
-    int bi = INT_MAX;
-#pragma unroll
-    for (int j = 0; j < PPT; ++j) {
-      d[j] = min_of(d[j], sq_dist_rn(sub_rn(x[j], cx), sub_rn(y[j], cy), sub_rn(z[j], cz)));
-      if (d[j] > bd) bd = d[j], bi = tid + j * THREADS;
-    }
-    for (int i = CAP + tid; i < n; i += THREADS) {
-      const acc_t dx = sub_rn(static_cast<acc_t>(p[3 * i]), cx), dy = sub_rn(static_cast<acc_t>(p[3 * i + 1]), cy),
-                  dz = sub_rn(static_cast<acc_t>(p[3 * i + 2]), cz);
-      const acc_t di = min_of(tail_dist[i], sq_dist_rn(dx, dy, dz));
-      tail_dist[i] = di;
-      if (di > bd) bd = di, bi = i;
-    }
-    warp_argmax(bd, bi);
-    const int buf = r & 1;  // round r+1 writes the other buffer, so no second barrier is needed
-    if (lane == 0) red_d[buf][warp] = bd, red_i[buf][warp] = bi;
-    __syncthreads();
-    bd = lane < WARPS ? red_d[buf][lane] : acc_t(-1);
-    bi = lane < WARPS ? red_i[buf][lane] : INT_MAX;
-    warp_argmax(bd, bi);
-    cur = bi;
+    if (tid == 0) seg.out[r] = seg.begin + cur;
+    if (r + 1 >= seg.rows) break;
+    acc_t cx, cy, cz, bd;
+    pts.coords(cur, sx, sy, sz, cx, cy, cz);
+    pts.fold(cx, cy, cz, bd, cur);
+    block_argmax<acc_t, WARPS>(bd, cur, red_d, red_i, r & 1);
   }
+}
+
+// A segment too large for one block's registers gets a cluster of CLUSTER blocks (Hopper, fp32
+// distances), each holding a contiguous 1/CLUSTER of it. A round is one block argmax, then each
+// block publishes its candidate (distance, row, coordinates) in its shared memory, one cluster
+// barrier, and every warp reads the CLUSTER candidates through distributed shared memory and
+// reduces them itself. Candidates are double-buffered by round parity: a block cannot write round
+// r + 2's candidate before every block has passed round r + 1's barrier, after its reads of round r.
+template <typename scalar_t, int THREADS, int PPT>
+__global__ void __launch_bounds__(THREADS)
+    fps_cluster_kernel(const scalar_t* __restrict__ points, int64_t num_points, const int32_t* __restrict__ offsets,
+                       const int32_t* __restrict__ sample_offsets, int64_t num_segments, int64_t total_samples,
+                       int start, float* __restrict__ scratch, int64_t* __restrict__ out) {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+  namespace cg = cooperative_groups;
+  constexpr int CAP = THREADS * PPT;
+  constexpr int WARPS = THREADS / 32;
+  extern __shared__ __align__(16) unsigned char smem[];
+  float* sx = reinterpret_cast<float*>(smem);
+  float* sy = sx + CAP;
+  float* sz = sy + CAP;
+  __shared__ float red_d[2][WARPS];
+  __shared__ int red_i[2][WARPS];
+  __shared__ float4 cand[2];  // (x, y, z, distance) of the block's farthest row
+  __shared__ int cand_i[2];
+
+  const cg::cluster_group cluster = cg::this_cluster();
+  const int rank = static_cast<int>(cluster.block_rank()), blocks = static_cast<int>(cluster.num_blocks());
+  const int tid = threadIdx.x, lane = tid % 32;
+  // The plan is the same in every block of the cluster; rank 0 writes its -1 rows.
+  const Segment seg = plan_segment(blockIdx.x / blocks, num_points, offsets, sample_offsets, num_segments,
+                                   total_samples, start, out, rank == 0, tid, THREADS);
+  if (seg.rows == 0) return;  // uniform over the cluster: no block waits at a barrier for it
+  const int part = (seg.n + blocks - 1) / blocks;
+  const int lo = min(seg.n, rank * part), hi = min(seg.n, lo + part);
+  const scalar_t* p = points + 3 * static_cast<int64_t>(seg.begin);
+  ThreadPoints<scalar_t, float, THREADS, PPT> pts{{}, {}, {}, {}, p, scratch + seg.begin, lo, hi, tid};
+  pts.load(sx, sy, sz);
+  __syncthreads();
+
+  int cur = start;
+  float cx = static_cast<float>(p[3 * cur]), cy = static_cast<float>(p[3 * cur + 1]), cz = static_cast<float>(p[3 * cur + 2]);
+  for (int r = 0;; ++r) {
+    if (rank == 0 && tid == 0) seg.out[r] = seg.begin + cur;
+    if (r + 1 >= seg.rows) break;
+    const int buf = r & 1;
+    float bd;
+    int bi;
+    pts.fold(cx, cy, cz, bd, bi);
+    block_argmax<float, WARPS>(bd, bi, red_d, red_i, buf);
+    if (tid == 0) {
+      float bx = 0, by = 0, bz = 0;
+      if (bi != INT_MAX) pts.coords(bi, sx, sy, sz, bx, by, bz);
+      cand[buf] = make_float4(bx, by, bz, bd);
+      cand_i[buf] = bi;
+    }
+    cluster.sync();
+    float4 c = make_float4(0, 0, 0, -1);
+    int ci = INT_MAX;
+    if (lane < blocks) {
+      c = *cluster.map_shared_rank(&cand[buf], lane);
+      ci = *cluster.map_shared_rank(&cand_i[buf], lane);
+    }
+    float wd = c.w;
+    int wi = ci;
+    warp_argmax(wd, wi);
+    const int src = __ffs(__ballot_sync(0xffffffffu, ci == wi && lane < blocks)) - 1;  // the lane that holds it
+    cur = wi;
+    cx = __shfl_sync(0xffffffffu, c.x, src), cy = __shfl_sync(0xffffffffu, c.y, src), cz = __shfl_sync(0xffffffffu, c.z, src);
+  }
+  cluster.sync();  // no block leaves while another may still read its candidates
+#endif
 }
 
 struct Config {
@@ -152,6 +273,47 @@ void launch(const at::Tensor& points, const at::Tensor& offsets, const at::Tenso
       points.data_ptr<scalar_t>(), points.size(0), offsets.data_ptr<int32_t>(), sample_offsets.data_ptr<int32_t>(),
       offsets.numel(), total_samples, static_cast<int>(start), scratch.data_ptr<acc_t>(), out.data_ptr<int64_t>());
   C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+// Segments beyond one block's registers: a cluster of 16 blocks each (8 where 16 cannot be
+// scheduled), 1024 threads x 8 rows per block, so clouds up to 131 072 (65 536) points stay on
+// chip. Returns false where no cluster can run (before Hopper); the one-block kernel runs then.
+template <typename scalar_t>
+bool launch_cluster(const at::Tensor& points, const at::Tensor& offsets, const at::Tensor& sample_offsets,
+                    int64_t total_samples, int64_t start, at::Tensor& scratch, at::Tensor& out, cudaStream_t stream) {
+  constexpr int THREADS = 1024, PPT = 8;
+  int device = 0, major = 0;
+  C10_CUDA_CHECK(cudaGetDevice(&device));
+  C10_CUDA_CHECK(cudaDeviceGetAttribute(&major, cudaDevAttrComputeCapabilityMajor, device));
+  if (major < 9) return false;
+  auto kernel = fps_cluster_kernel<scalar_t, THREADS, PPT>;
+  const int smem = 3 * sizeof(float) * THREADS * PPT;
+  C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, smem));
+  C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeNonPortableClusterSizeAllowed, 1));
+  for (const unsigned blocks : {16u, 8u}) {
+    cudaLaunchAttribute attr;
+    attr.id = cudaLaunchAttributeClusterDimension;
+    attr.val.clusterDim.x = blocks, attr.val.clusterDim.y = 1, attr.val.clusterDim.z = 1;
+    cudaLaunchConfig_t cfg = {};
+    cfg.gridDim = dim3(static_cast<unsigned>(offsets.numel()) * blocks);
+    cfg.blockDim = dim3(THREADS);
+    cfg.dynamicSmemBytes = smem;
+    cfg.stream = stream;
+    cfg.attrs = &attr;
+    cfg.numAttrs = 1;
+    int clusters = 0;
+    if (cudaOccupancyMaxActiveClusters(&clusters, kernel, &cfg) != cudaSuccess || clusters == 0) {
+      (void)cudaGetLastError();  // clear the error of a cluster size the device refuses
+      continue;
+    }
+    C10_CUDA_CHECK(cudaLaunchKernelEx(&cfg, kernel, static_cast<const scalar_t*>(points.data_ptr<scalar_t>()),
+                                      points.size(0), static_cast<const int32_t*>(offsets.data_ptr<int32_t>()),
+                                      static_cast<const int32_t*>(sample_offsets.data_ptr<int32_t>()), offsets.numel(),
+                                      total_samples, static_cast<int>(start), scratch.data_ptr<float>(),
+                                      out.data_ptr<int64_t>()));
+    return true;
+  }
+  return false;
 }
 
 // Register capacities, smallest first; the launch takes the first that holds the mean segment.
@@ -179,6 +341,12 @@ void dispatch(const at::Tensor& points, const at::Tensor& offsets, const at::Ten
   }
   at::Tensor scratch = at::empty({points.size(0)}, points.options().dtype(c10::CppTypeToScalarType<acc_t>::value));
   cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
+  constexpr int64_t kBlockCap = 1024 * 8;  // the largest one-block config
+  if constexpr (std::is_same_v<acc_t, float>) {
+    if (mean_size > kBlockCap && launch_cluster<scalar_t>(points, offsets, sample_offsets, total_samples, start,
+                                                           scratch, out, stream))
+      return;
+  }
   switch (pick) {
 #define MSECNET_FPS_CASE(c, T, P) \
   case c: launch<scalar_t, acc_t, T, P>(points, offsets, sample_offsets, total_samples, start, scratch, out, stream); break;
