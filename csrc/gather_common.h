@@ -84,8 +84,12 @@ inline void check_neighbourhoods(const at::Tensor& u, const at::Tensor& idx) {
   check_index_range(idx, u.size(0));
 }
 
-inline void check_gather_max_backward(const at::Tensor& grad_out, const at::Tensor& argmax, int64_t num_rows) {
+inline void check_gather_max_backward(const at::Tensor& grad_out, const at::Tensor& argmax, const at::Tensor& idx,
+                                      int64_t num_rows) {
   check_features(grad_out, "grad_out");
+  check_index(idx, grad_out);
+  MSECNET_CHECK(idx.size(0) == grad_out.size(0), "idx must have one neighbourhood per row of grad_out (",
+                grad_out.size(0), "), got ", idx.size(0));
   MSECNET_CHECK(argmax.scalar_type() == at::kLong && argmax.sizes() == grad_out.sizes(),
                 "argmax must be an int64 tensor of the shape of grad_out ", grad_out.sizes(), ", got ",
                 argmax.scalar_type(), " ", argmax.sizes());

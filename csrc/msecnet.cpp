@@ -45,6 +45,7 @@ TORCH_LIBRARY(msecnet, m) {
   // ---- backward passes (deterministic: no floating-point atomics) ----
   m.def("interpolate_backward(Tensor grad_out, Tensor feat, Tensor idx, Tensor weight) -> (Tensor, Tensor)");
   m.def("edge_relu_mean_backward(Tensor grad_out, Tensor u, Tensor idx) -> Tensor");
-  m.def("gather_max_backward(Tensor grad_out, Tensor argmax, int num_rows) -> Tensor");
+  // argmax and idx as gather_max(x, idx) took and returned them; num_rows = x.size(0).
+  m.def("gather_max_backward(Tensor grad_out, Tensor argmax, Tensor idx, int num_rows) -> Tensor");
   m.def("gather_offset_linear_backward(Tensor grad_out, Tensor idx, Tensor offset, Tensor weight, int num_rows) -> (Tensor, Tensor, Tensor)");
 }

@@ -184,7 +184,7 @@ def test_opcheck(device, seed):
         (torch.ops.msecnet.edge_relu_mean.default, (u.requires_grad_(), idx)),
         (torch.ops.msecnet.edge_relu_mean_backward.default, (torch.randn_like(u), u.detach(), idx)),
         (torch.ops.msecnet.gather_max.default, (x.requires_grad_(), midx)),
-        (torch.ops.msecnet.gather_max_backward.default, (torch.randn(8, 7, device=device), argmax, 10)),
+        (torch.ops.msecnet.gather_max_backward.default, (torch.randn(8, 7, device=device), argmax, midx, 10)),
         (torch.ops.msecnet.gather_offset_linear.default, (g.requires_grad_(), gidx, off.requires_grad_(),
                                                           w.requires_grad_())),
         (torch.ops.msecnet.gather_offset_linear_backward.default,
@@ -247,6 +247,6 @@ def test_kernel_side_checks():
     with pytest.raises(RuntimeError, match="offset has dtype Double but g has Float"):
         torch.ops.msecnet.gather_offset_linear(x, idx, torch.zeros(5, 3, 3, dtype=torch.float64), torch.zeros(4, 3))
     with pytest.raises(RuntimeError, match="argmax holds indices"):
-        torch.ops.msecnet.gather_max_backward(x, torch.full((5, 4), 9, dtype=torch.int64), 5)
+        torch.ops.msecnet.gather_max_backward(x, torch.full((5, 4), 9, dtype=torch.int64), idx, 5)
     with pytest.raises(RuntimeError, match="grad_out must have shape"):
         torch.ops.msecnet.edge_relu_mean_backward(x[:3], x, idx)

@@ -153,8 +153,11 @@ std::tuple<at::Tensor, at::Tensor> gather_max_cpu(const at::Tensor& x, const at:
 
 // Scatter through argmax without atomics: each thread owns a band of channels and walks the rows
 // in ascending order, so every sum has a fixed order whatever the number of threads.
-at::Tensor gather_max_backward_cpu(const at::Tensor& grad_out, const at::Tensor& argmax, int64_t num_rows) {
-  check_gather_max_backward(grad_out, argmax, num_rows);
+// Scatters by argmax alone, a channel block per task (idx is checked, not needed: the CUDA kernel
+// uses it to invert the gather without float atomics).
+at::Tensor gather_max_backward_cpu(const at::Tensor& grad_out, const at::Tensor& argmax, const at::Tensor& idx,
+                                   int64_t num_rows) {
+  check_gather_max_backward(grad_out, argmax, idx, num_rows);
   const int64_t m = grad_out.size(0), C = grad_out.size(1);
   at::Tensor grad_x = at::zeros({num_rows, C}, grad_out.options());
   AT_DISPATCH_FLOATING_TYPES(grad_out.scalar_type(), "gather_max_backward_cpu", [&] {

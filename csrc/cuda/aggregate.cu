@@ -125,19 +125,33 @@ __global__ void __launch_bounds__(kThreads) gather_max_kernel(
   }
 }
 
-// grad_x (flattened) element e = sum of grad_out over the positions whose argmax key is e, in
-// ascending position order (inverse map over keys argmax * C + c).
-template <typename T>
+// grad_x[r, c] = sum of grad_out[i, c] over the rows i whose max at channel c came from row r, in
+// ascending i (the CPU kernel's order). The rows i that gathered r come from the inverse map of idx
+// (m * k keys, not the m * C of argmax); a row that lists r twice has adjacent slots in the map and
+// is visited once.
+template <typename T, int VEC>
 __global__ void __launch_bounds__(kThreads) gather_max_backward_kernel(
-    const T* __restrict__ grad_out, const int64_t* __restrict__ order, const int64_t* __restrict__ row_ptr,
-    T* __restrict__ grad_x, int64_t total) {
+    const T* __restrict__ grad_out, const int64_t* __restrict__ argmax, const int64_t* __restrict__ order,
+    const int64_t* __restrict__ row_ptr, T* __restrict__ grad_x, int64_t n, int64_t k, int64_t packs) {
   using acc_t = at::opmath_type<T>;
-  for (int64_t e = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x; e < total;
-       e += static_cast<int64_t>(gridDim.x) * blockDim.x) {
-    acc_t acc = 0;
-    const int64_t end = row_ptr[e + 1];
-    for (int64_t p = row_ptr[e]; p < end; ++p) acc += static_cast<acc_t>(grad_out[order[p]]);
-    grad_x[e] = static_cast<T>(acc);
+  MSECNET_FOR_ROW_PACKS(r, pack, n, packs) {
+    acc_t acc[VEC] = {};
+    int64_t prev = -1;
+    const int64_t end = row_ptr[r + 1];
+    for (int64_t p = row_ptr[r]; p < end; ++p) {
+      const int64_t i = order[p] / k;
+      if (i == prev) continue;
+      prev = i;
+      const Pack<T, VEC> g = load_pack<T, VEC>(grad_out + i * packs * VEC, pack);
+      const int64_t* a = argmax + (i * packs + pack) * VEC;
+#pragma unroll
+      for (int e = 0; e < VEC; ++e)
+        if (a[e] == r) acc[e] += static_cast<acc_t>(g.v[e]);
+    }
+    Pack<T, VEC> o;
+#pragma unroll
+    for (int e = 0; e < VEC; ++e) o.v[e] = static_cast<T>(acc[e]);
+    store_pack<T, VEC>(grad_x + r * packs * VEC, pack, o);
   }
 }
 
@@ -206,28 +220,46 @@ __global__ void __launch_bounds__(kThreads) offset_grad_kernel(
   }
 }
 
-// grad_weight, first pass: block (chunk, channel block) sums grad_out[s, c] * offset[s, d] over
-// its chunk of slots into partial[chunk, d, c] (acc_t). The chunking depends only on the sizes.
-template <typename T>
+// grad_weight, first pass: block `chunk` sums grad_out[s, c] * offset[s, d] over its slots into
+// partial[chunk, d, c] (acc_t). Threads are (pack, slot lane) tiles as in the row kernels, so a block
+// reads whole grad_out rows; the lanes of a pack are then summed in lane order through shared
+// memory. The result depends only on the sizes.
+template <typename T, int VEC>
 __global__ void __launch_bounds__(kThreads) weight_grad_partial_kernel(
     const T* __restrict__ grad_out, const int64_t* __restrict__ idx, const T* __restrict__ offset,
-    at::opmath_type<T>* __restrict__ partial, int64_t slots, int64_t C, int64_t chunk) {
+    at::opmath_type<T>* __restrict__ partial, int64_t slots, int64_t packs, int64_t chunk) {
   using acc_t = at::opmath_type<T>;
-  const int64_t c = blockIdx.y * static_cast<int64_t>(blockDim.x) + threadIdx.x;
-  if (c >= C) return;
-  acc_t a0 = 0, a1 = 0, a2 = 0;
-  const int64_t end = std::min(slots, (blockIdx.x + 1) * chunk);
-  for (int64_t s = blockIdx.x * chunk; s < end; ++s) {
-    if (idx[s] < 0) continue;
-    const acc_t gval = static_cast<acc_t>(grad_out[s * C + c]);
-    a0 += gval * static_cast<acc_t>(offset[s * 3]);
-    a1 += gval * static_cast<acc_t>(offset[s * 3 + 1]);
-    a2 += gval * static_cast<acc_t>(offset[s * 3 + 2]);
+  __shared__ acc_t lanes[kThreads * 3 * VEC];
+  const int64_t C = packs * VEC, first = blockIdx.x * chunk, last = std::min(slots, first + chunk);
+  acc_t* mine = lanes + (threadIdx.y * blockDim.x + threadIdx.x) * 3 * VEC;
+  for (int64_t p0 = 0; p0 < packs; p0 += blockDim.x) {  // the same trip count in every thread (barriers)
+    const int64_t pack = p0 + threadIdx.x;
+    const bool on = pack < packs;
+    acc_t a[3][VEC] = {};
+    for (int64_t s = first + threadIdx.y; on && s < last; s += blockDim.y) {
+      if (idx[s] < 0) continue;
+      const Pack<T, VEC> g = load_pack<T, VEC>(grad_out + s * C, pack);
+#pragma unroll
+      for (int d = 0; d < 3; ++d) {
+        const acc_t o = static_cast<acc_t>(offset[s * 3 + d]);
+#pragma unroll
+        for (int e = 0; e < VEC; ++e) a[d][e] += static_cast<acc_t>(g.v[e]) * o;
+      }
+    }
+#pragma unroll
+    for (int d = 0; d < 3; ++d)
+#pragma unroll
+      for (int e = 0; e < VEC; ++e) mine[d * VEC + e] = a[d][e];
+    __syncthreads();
+    if (threadIdx.y == 0 && on) {
+      for (int de = 0; de < 3 * VEC; ++de) {
+        acc_t sum = 0;
+        for (unsigned y = 0; y < blockDim.y; ++y) sum += lanes[(y * blockDim.x + threadIdx.x) * 3 * VEC + de];
+        partial[(blockIdx.x * 3 + de / VEC) * C + pack * VEC + de % VEC] = sum;
+      }
+    }
+    __syncthreads();
   }
-  acc_t* p = partial + blockIdx.x * 3 * C;
-  p[c] = a0;
-  p[C + c] = a1;
-  p[2 * C + c] = a2;
 }
 
 // Second pass: grad_weight[c, d] = sum over chunks (in order) of partial[chunk, d, c].
@@ -314,22 +346,25 @@ std::tuple<at::Tensor, at::Tensor> gather_max_cuda(const at::Tensor& x, const at
   return {values, argmax};
 }
 
-at::Tensor gather_max_backward_cuda(const at::Tensor& grad_out, const at::Tensor& argmax, int64_t num_rows) {
-  check_gather_max_backward(grad_out, argmax, num_rows);
+at::Tensor gather_max_backward_cuda(const at::Tensor& grad_out, const at::Tensor& argmax, const at::Tensor& idx,
+                                    int64_t num_rows) {
+  check_gather_max_backward(grad_out, argmax, idx, num_rows);
   const c10::cuda::CUDAGuard guard(grad_out.device());
-  const int64_t C = grad_out.size(1);
+  const int64_t C = grad_out.size(1), k = idx.size(1);
   at::Tensor grad_x = at::empty({num_rows, C}, grad_out.options());
-  const int64_t total = grad_x.numel();
-  if (total == 0) return grad_x;
-  // Keys of the flattened (m, C) positions: the grad_x element each one feeds, -1 for none.
-  const at::Tensor channel = at::arange(C, argmax.options());
-  const at::Tensor keys = at::where(argmax >= 0, argmax * C + channel, at::full({}, -1, argmax.options()));
-  const InverseMap inv = inverse_map(keys, total);
+  if (grad_x.numel() == 0) return grad_x;
+  const InverseMap inv = inverse_map(idx, num_rows);
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, grad_out.scalar_type(), "gather_max_backward_cuda", [&] {
-    gather_max_backward_kernel<scalar_t><<<flat_blocks(total), kThreads, 0, c10::cuda::getCurrentCUDAStream()>>>(
-        grad_out.const_data_ptr<scalar_t>(), inv.order.const_data_ptr<int64_t>(), inv.row_ptr.const_data_ptr<int64_t>(),
-        grad_x.mutable_data_ptr<scalar_t>(), total);
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
+    const scalar_t* G = grad_out.const_data_ptr<scalar_t>();
+    scalar_t* GX = grad_x.mutable_data_ptr<scalar_t>();
+    with_pack_width<scalar_t>(packs_fit<scalar_t>(C, {G, GX}), [&](auto width) {
+      constexpr int VEC = decltype(width)::value;
+      const RowTiles t = row_tiles(num_rows, C / VEC);
+      gather_max_backward_kernel<scalar_t, VEC><<<t.grid, t.block, 0, c10::cuda::getCurrentCUDAStream()>>>(
+          G, argmax.const_data_ptr<int64_t>(), inv.order.const_data_ptr<int64_t>(), inv.row_ptr.const_data_ptr<int64_t>(),
+          GX, num_rows, k, C / VEC);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    });
   });
   return grad_x;
 }
@@ -381,17 +416,16 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> gather_offset_linear_backward_cud
     const scalar_t* W = wt.const_data_ptr<scalar_t>();
     const int64_t* I = idx.const_data_ptr<int64_t>();
     const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
+    at::Tensor partial = at::empty({chunks, 3, C}, grad_out.options().dtype(c10::CppTypeToScalarType<acc_t>::value));
     with_pack_width<scalar_t>(packs_fit<scalar_t>(C, {G, W}), [&](auto width) {
       constexpr int VEC = decltype(width)::value;
       offset_grad_kernel<scalar_t, VEC><<<warp_blocks(slots), kThreads, 0, stream>>>(
           G, I, W, grad_offset.mutable_data_ptr<scalar_t>(), slots, C / VEC);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
+      weight_grad_partial_kernel<scalar_t, VEC><<<static_cast<unsigned>(chunks), row_tiles(1, C / VEC).block, 0, stream>>>(
+          G, I, offset.const_data_ptr<scalar_t>(), partial.mutable_data_ptr<acc_t>(), slots, C / VEC, chunk);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
     });
-    at::Tensor partial = at::empty({chunks, 3, C}, grad_out.options().dtype(c10::CppTypeToScalarType<acc_t>::value));
-    const dim3 grid(static_cast<unsigned>(chunks), static_cast<unsigned>((C + kThreads - 1) / kThreads));
-    weight_grad_partial_kernel<scalar_t><<<grid, kThreads, 0, stream>>>(
-        G, I, offset.const_data_ptr<scalar_t>(), partial.mutable_data_ptr<acc_t>(), slots, C, chunk);
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
     weight_grad_reduce_kernel<scalar_t><<<flat_blocks(3 * C), kThreads, 0, stream>>>(
         partial.const_data_ptr<acc_t>(), grad_weight.mutable_data_ptr<scalar_t>(), chunks, C);
     C10_CUDA_KERNEL_LAUNCH_CHECK();

@@ -95,7 +95,7 @@ def _gather_max_fake(x, idx):
 
 
 @register_fake("gather_max_backward")
-def _gather_max_backward_fake(grad_out, argmax, num_rows):
+def _gather_max_backward_fake(grad_out, argmax, idx, num_rows):
     return grad_out.new_empty((num_rows, grad_out.shape[1]))
 
 
@@ -120,15 +120,15 @@ def _edge_backward(ctx, grad_out):
 
 
 def _max_setup(ctx, inputs, output):
-    x, _ = inputs
+    x, idx = inputs
     ctx.num_rows = x.shape[0]
-    ctx.save_for_backward(output[1])
+    ctx.save_for_backward(output[1], idx)
     ctx.mark_non_differentiable(output[1])
 
 
 def _max_backward(ctx, grad_out, _grad_argmax):
-    (argmax,) = ctx.saved_tensors
-    return ops().gather_max_backward(grad_out.contiguous(), argmax, ctx.num_rows), None
+    argmax, idx = ctx.saved_tensors
+    return ops().gather_max_backward(grad_out.contiguous(), argmax, idx, ctx.num_rows), None
 
 
 def _gol_setup(ctx, inputs, output):
