@@ -36,12 +36,15 @@ step_tests() {
 }
 step_memcheck() {
   (cd tests && timeout ${MEMCHECK_SECONDS:-150} compute-sanitizer --tool memcheck --error-exitcode 9 python -m pytest -q -rfE -p no:cacheprovider \
-     -k "cuda" test_ops_fps.py test_ops_knn.py test_ops_interpolate.py test_ops_aggregate.py > "$LOGS/memcheck.log" 2>&1; \
+     -k "cuda" ${MEMCHECK_FILES:-test_ops_fps.py test_ops_knn.py test_ops_interpolate.py test_ops_aggregate.py} > "$LOGS/memcheck.log" 2>&1; \
    echo "memcheck exit $?"; grep -E "^(FAILED|ERROR)|passed|failed|ERROR SUMMARY" "$LOGS/memcheck.log" | tail -20)
 }
 step_bench-ops() { python benchmarks/bench_ops.py --device cuda ${BENCH_OPS_ARGS:-} --json "$LOGS/bench_ops_cuda${BENCH_TAG:-}.json"; }
+# BENCH_TRAIN_ARGS narrows the native rows; BENCH_TRAIN_REFERENCE=0 skips the reference row.
 step_bench-train() {
-  python benchmarks/bench_train.py --backend native --iters 15 --json "$LOGS/bench_train.json" --profile "$LOGS/profile_train.txt"
+  python benchmarks/bench_train.py --backend native --iters 15 ${BENCH_TRAIN_ARGS:-} --json "$LOGS/bench_train.json" \
+    --profile "$LOGS/profile_train.txt"
+  [ "${BENCH_TRAIN_REFERENCE:-1}" = 1 ] || return 0
   python benchmarks/bench_train.py --backend reference --d-fused 512 --precision fp32 --warmup 1 --iters 2 \
     --json "$LOGS/bench_train_reference.json"
 }
@@ -80,6 +83,7 @@ step_export() {
 }
 # EVAL="NAME=WEIGHTS ...": each model on the suite's six test lists and on the genuine PCPNet clouds.
 step_eval() {
+  while [ -f data_cache/suite.writing ]; do sleep 2; done
   mkdir -p data_cache/pcpnet_genuine  # the genuine clouds with ground truth, without PCPNet's lists
   for f in armadillo100k.xyz armadillo100k.normals armadillo100k.pidx bunny100k.xyz bunny100k.normals; do
     ln -sf "$PWD/.carry/shared/data/pcpnet/$f" data_cache/pcpnet_genuine/$f
