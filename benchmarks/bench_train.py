@@ -9,12 +9,17 @@ the step's cost depends on the cloud sizes, not on the shapes.
 
     python benchmarks/bench_train.py                       # CUDA, the full table
     python benchmarks/bench_train.py --quick --device cpu  # a smoke run on the CPU
+
+`--compile` adds rows for the native step with the model under torch.compile (inductor fuses the
+BatchNorm statistics, activations and casts that eager mode runs as separate kernels); the first
+step, which compiles, is timed apart.
 """
 import argparse
 import json
 import math
 import os
 import sys
+import time
 
 import torch
 
@@ -60,11 +65,12 @@ def synthetic_clouds(num_clouds, points, device, seed=0):
     return PackedClouds(names, clouds, normals, device)
 
 
-def bench_one(data, d_fused, precision, backend, args, device):
+def bench_one(data, d_fused, precision, backend, args, device, compiled=False):
     check_backend(backend, device)
     autocast = precision_context(precision, device)
     torch.manual_seed(0)
     model = MSECNet(d_fused=d_fused).to(device).train()
+    forward = torch.compile(model) if compiled else model
     optimizer = torch.optim.AdamW(model.parameters(), lr=2e-3, weight_decay=1e-4, fused=device.type == "cuda")
     sampler = EpochSampler(data.num_points, args.batch_size * (args.warmup + args.iters + 1), args.batch_size, seed=0,
                            device=device)
@@ -74,23 +80,33 @@ def bench_one(data, d_fused, precision, backend, args, device):
 
     def step():
         xyz, gt, _ = patches()
-        train_step(model, optimizer, xyz, gt, autocast)
+        train_step(forward, optimizer, xyz, gt, autocast)
 
     if device.type == "cuda":
         torch.cuda.empty_cache()
         torch.cuda.reset_peak_memory_stats(device)
+    compile_s = None
     try:
-        if backend == "native":
+        if compiled:
+            start = time.perf_counter()
+            step()
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            compile_s = round(time.perf_counter() - start, 1)
+        elif backend == "native":
             write_profile(args.profile, f"training step d_fused={d_fused} {precision}, batch {args.batch_size}",
                           step, device)
         median = time_call(step, device, repeats=args.iters, warmup=args.warmup) * 1e3
         data_median = time_call(patches, device, repeats=args.iters, warmup=1) * 1e3
     except torch.cuda.OutOfMemoryError:
-        return {"d_fused": d_fused, "precision": precision, "backend": backend, "error": "out of memory"}
+        return {"d_fused": d_fused, "precision": precision, "backend": backend + ("+compile" if compiled else ""),
+                "error": "out of memory"}
     finally:
         ops.set_backend("native")
-    row = {"d_fused": d_fused, "precision": precision, "backend": backend, "ms_per_iter": round(median, 2),
-           "it_per_s": round(1e3 / median, 2), "data_ms": round(data_median, 2)}
+    row = {"d_fused": d_fused, "precision": precision, "backend": backend + ("+compile" if compiled else ""),
+           "ms_per_iter": round(median, 2), "it_per_s": round(1e3 / median, 2), "data_ms": round(data_median, 2)}
+    if compile_s is not None:
+        row["first_step_s"] = compile_s
     if device.type == "cuda":
         row["peak_mem_gb"] = round(torch.cuda.max_memory_allocated(device) / 2**30, 2)
     if args.batch_size == 128 and args.patch_size == 700:  # the protocol's sizes: project the whole run
@@ -116,6 +132,7 @@ def main(argv=None):
     p.add_argument("--json", help="write the results here as well")
     p.add_argument("--profile", metavar="FILE", help="write a kernel-by-kernel profile of the first native config")
     p.add_argument("--quick", action="store_true", help="tiny sizes for a CPU smoke run")
+    p.add_argument("--compile", action="store_true", help="also time the native step with torch.compile(model)")
     args = p.parse_args(argv)
     if args.quick:
         args.batch_size, args.patch_size, args.clouds, args.points = 4, 128, 2, 3000
@@ -135,22 +152,25 @@ def main(argv=None):
                 except RuntimeError as exc:  # e.g. no kernels for this device in this build
                     rows.append({"d_fused": d_fused, "precision": precision, "backend": backend, "error": str(exc)})
                 print(json.dumps(rows[-1]), file=sys.stderr)
+            if args.compile and "native" in args.backend:
+                rows.append(bench_one(data, d_fused, precision, "native", args, device, compiled=True))
+                print(json.dumps(rows[-1]), file=sys.stderr)
     by_key = {(r["d_fused"], r["precision"], r["backend"]): r for r in rows}
     for r in rows:
         ref = by_key.get((r["d_fused"], r["precision"], "reference"))
         if r["backend"] == "native" and "ms_per_iter" in r and ref and "ms_per_iter" in ref:
             r["speedup_vs_reference"] = round(ref["ms_per_iter"] / r["ms_per_iter"], 2)
     device_name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu ({torch.get_num_threads()} threads)"
-    header = f"{'d_fused':>7} {'precision':>9} {'backend':>9} {'ms/it':>8} {'it/s':>7} {'data ms':>8} " \
+    header = f"{'d_fused':>7} {'precision':>9} {'backend':>14} {'ms/it':>8} {'it/s':>7} {'data ms':>8} " \
              f"{'150 ep min':>10} {'target':>7} {'peak GB':>8} {'x ref':>6}"
     print(f"training step, batch {args.batch_size} x {args.patch_size} points, {args.clouds} clouds x {args.points} "
           f"points, {device_name}, torch {torch.__version__}")
     print(header)
     for r in rows:
         if "error" in r:
-            print(f"{r['d_fused']:>7} {r['precision']:>9} {r['backend']:>9}  {r['error'][:80]}")
+            print(f"{r['d_fused']:>7} {r['precision']:>9} {r['backend']:>14}  {r['error'][:80]}")
             continue
-        print(f"{r['d_fused']:>7} {r['precision']:>9} {r['backend']:>9} {r['ms_per_iter']:>8.2f} {r['it_per_s']:>7.2f} "
+        print(f"{r['d_fused']:>7} {r['precision']:>9} {r['backend']:>14} {r['ms_per_iter']:>8.2f} {r['it_per_s']:>7.2f} "
               f"{r['data_ms']:>8.2f} {r.get('protocol_minutes', '-'):>10} {r.get('target_ms', '-'):>7} "
               f"{r.get('peak_mem_gb', '-'):>8} {r.get('speedup_vs_reference', '-'):>6}")
     result = {"device": device_name, "torch": torch.__version__, "batch_size": args.batch_size,
