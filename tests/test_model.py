@@ -137,6 +137,27 @@ def test_hoisted_pnconv_equals_the_plain_layer(c_in, mode, chunk_values, monkeyp
     torch.testing.assert_close(conv(x, nb), _plain_pnconv(conv, x, nb))
 
 
+def test_pnconv_gradients_equal_the_plain_layer_with_duplicate_points():
+    """The max over neighbours takes torch.max's backward (one maximum gets the gradient) where the
+    plain layer's amax splits it among ties: with duplicate points, whose rows tie exactly, the
+    parameters' gradients still agree."""
+    torch.manual_seed(5)
+    xyz = _patches(2, 30, seed=5, dtype=torch.float64)
+    xyz[:, 10:14] = xyz[:, 3:4]  # four copies of one point in each patch
+    nb = neighbourhood(xyz, xyz, knn_rows(xyz, xyz, 7)[0])
+    conv = PNConv(5, 6).double()
+    x = torch.randn(60, 5, dtype=torch.float64)
+    x[10:14], x[40:44] = x[3], x[33]  # the duplicates' features are identical too
+    grad_out = torch.randn(60, 6, dtype=torch.float64)
+    grads = []
+    for layer in (conv, lambda x, nb: _plain_pnconv(conv, x, nb)):
+        conv.zero_grad()
+        (layer(x, nb) * grad_out).sum().backward()
+        grads.append([p.grad.clone() for p in conv.parameters()])
+    for ours, plain in zip(*grads):
+        torch.testing.assert_close(ours, plain)
+
+
 @pytest.mark.parametrize("c_in", [0, 5])
 def test_pnconv_without_centres(c_in):
     conv = PNConv(c_in, 6).eval()

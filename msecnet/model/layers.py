@@ -61,6 +61,17 @@ def interpolation(query_xyz, ref_xyz, k=3):
     return Interpolation(rows, ops.inverse_distance_weights(dist2))
 
 
+def max_over(x, dim, keepdim=False):
+    """x.amax(dim), with torch.max's backward when a gradient is needed: that scatters the gradient
+    to one maximum per output, where amax's compares x with the result, counts ties and scales,
+    several passes over x (the (m, k, c) rows of a PN-conv). They differ only at exact ties, which
+    here come from duplicate points (identical rows, so the parameters' gradients agree) or from
+    zeros whose ReLU passes no gradient either way."""
+    if torch.is_grad_enabled() and x.requires_grad:
+        return x.max(dim, keepdim=keepdim).values
+    return x.amax(dim, keepdim=keepdim)
+
+
 def fold_batchnorm(weight, bias, bn):
     """Weight and bias of Linear followed by an eval-mode BatchNorm as one Linear: inference then
     skips a full pass over the activations for every BatchNorm."""
@@ -134,7 +145,7 @@ class PNConv(nn.Module):
         else:
             h = F.linear(F.relu(h, inplace=True), *second)
         # max_j relu(h_j) = relu(max_j h_j): the last ReLU runs on k times fewer values.
-        return F.relu(h.view(m, k, c).amax(1))
+        return F.relu(max_over(h.view(m, k, c), 1))
 
 
 class ResidualBlock(nn.Module):
@@ -160,7 +171,7 @@ class Downsample(nn.Module):
         self.lbr = LBR(3 + c_in, c_out)
 
     def forward(self, x, nb):
-        pooled = torch.cat([nb.offset.amax(1).to(x.dtype), ops.gather_max(x, nb.idx)], dim=1)
+        pooled = torch.cat([max_over(nb.offset, 1).to(x.dtype), ops.gather_max(x, nb.idx)], dim=1)
         return self.lbr(pooled)
 
 
@@ -193,7 +204,7 @@ class EdgeConv(nn.Module):
         h = F.linear(x, w_diff)[rows] + centre.unsqueeze(1)
         m, k, c = h.shape
         h = F.leaky_relu(self.bn(h.reshape(m * k, c)), self.negative_slope)
-        return h.view(m, k, c).amax(1)
+        return max_over(h.view(m, k, c), 1)
 
 
 def feature_knn_rows(x, batch, k):

@@ -18,7 +18,7 @@ from torch import nn
 from msecnet import ops
 from .layers import (LBR, AdaptiveLaplacian, Downsample, EdgeConditioning, EdgeConv,
                      MultiScaleFusion, PNConv, RawLaplacian, ResidualBlock, Upsample,
-                     feature_knn_rows, interpolation, knn_rows, neighbourhood)
+                     feature_knn_rows, interpolation, knn_rows, max_over, neighbourhood)
 
 ENCODER_CHANNELS = (64, 128, 256, 512)  # f^1..f^4 of the PointNet++-style backbone
 DGCNN_CHANNELS = (64, 64, 128, 256)     # the 4 EdgeConv outputs of the DGCNN backbone
@@ -197,7 +197,7 @@ class DGCNNDecoder(nn.Module):
     def forward(self, scales, batch):
         local = torch.cat(scales, dim=1)
         n = local.shape[0] // batch
-        glob = self.global_lbr(local).view(batch, n, -1).amax(1, keepdim=True).expand(-1, n, -1)
+        glob = max_over(self.global_lbr(local).view(batch, n, -1), 1, keepdim=True).expand(-1, n, -1)
         return self.out(torch.cat([local, glob.reshape(batch * n, -1).to(local.dtype)], dim=1))
 
 
