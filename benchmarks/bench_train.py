@@ -71,6 +71,7 @@ def bench_one(data, d_fused, precision, backend, args, device, compiled=False):
     torch.manual_seed(0)
     model = MSECNet(d_fused=d_fused).to(device).train()
     forward = torch.compile(model) if compiled else model
+    label = backend + ("+compile" if compiled else "")
     optimizer = torch.optim.AdamW(model.parameters(), lr=2e-3, weight_decay=1e-4, fused=device.type == "cuda")
     sampler = EpochSampler(data.num_points, args.batch_size * (args.warmup + args.iters + 1), args.batch_size, seed=0,
                            device=device)
@@ -99,12 +100,11 @@ def bench_one(data, d_fused, precision, backend, args, device, compiled=False):
         median = time_call(step, device, repeats=args.iters, warmup=args.warmup) * 1e3
         data_median = time_call(patches, device, repeats=args.iters, warmup=1) * 1e3
     except torch.cuda.OutOfMemoryError:
-        return {"d_fused": d_fused, "precision": precision, "backend": backend + ("+compile" if compiled else ""),
-                "error": "out of memory"}
+        return {"d_fused": d_fused, "precision": precision, "backend": label, "error": "out of memory"}
     finally:
         ops.set_backend("native")
-    row = {"d_fused": d_fused, "precision": precision, "backend": backend + ("+compile" if compiled else ""),
-           "ms_per_iter": round(median, 2), "it_per_s": round(1e3 / median, 2), "data_ms": round(data_median, 2)}
+    row = {"d_fused": d_fused, "precision": precision, "backend": label, "ms_per_iter": round(median, 2),
+           "it_per_s": round(1e3 / median, 2), "data_ms": round(data_median, 2)}
     if compile_s is not None:
         row["first_step_s"] = compile_s
     if device.type == "cuda":

@@ -152,9 +152,8 @@ std::tuple<at::Tensor, at::Tensor> gather_max_cpu(const at::Tensor& x, const at:
 }
 
 // Scatter through argmax without atomics: each thread owns a band of channels and walks the rows
-// in ascending order, so every sum has a fixed order whatever the number of threads.
-// Scatters by argmax alone, a channel block per task (idx is checked, not needed: the CUDA kernel
-// uses it to invert the gather without float atomics).
+// in ascending order, so every sum has a fixed order whatever the number of threads. idx is only
+// checked here; the CUDA kernel needs it to invert the gather.
 at::Tensor gather_max_backward_cpu(const at::Tensor& grad_out, const at::Tensor& argmax, const at::Tensor& idx,
                                    int64_t num_rows) {
   check_gather_max_backward(grad_out, argmax, idx, num_rows);

@@ -7,8 +7,9 @@ the same function: in eval mode every patch is computed on its own (BatchNorm us
 statistics), so padding the last, shorter batch with copies of a real patch leaves the real outputs
 alone. The results equal the eager ones up to rounding, not bit for bit (cuBLAS may pick other
 kernels inside a capture and for the padded batch), and replays are deterministic. It needs ops
-that never wait for the device, which is why the model's neighbourhoods use `knn_batched`. The graph reads the parameters where they live, so weights changed in place are
-seen; a model moved or re-created gets a new capture (the cache keys on parameter addresses).
+that never wait for the device, which is why the model's neighbourhoods use `knn_batched`. The
+graph reads the parameters where they live, so weights changed in place are seen; a model moved
+or re-created gets a new capture (the cache keys on parameter addresses).
 """
 import warnings
 import weakref
