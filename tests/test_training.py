@@ -250,3 +250,12 @@ def test_cli_model_options_train_the_backbone_only_ablation(data_dir, tmp_path):
     state = ckpt.load_checkpoint(os.path.join(run, "checkpoints", "last"))
     assert state["model_config"]["msec_stream"] is False
     assert {k.split(".")[0] for k in state["model"]} == {"encoder", "decoder", "head"}   # no MSEC stream
+
+
+
+def test_compile_option_compiles_the_training_forward_only(data_dir, tmp_path):
+    # test_model.py shows the compiled model's outputs and gradients equal the eager ones
+    trainer = Trainer(_config(data_dir, tmp_path / "run", compile=True))
+    assert trainer.train_forward is not trainer.model
+    assert trainer.train_forward._orig_mod is trainer.model
+    assert Trainer(_config(data_dir, tmp_path / "eager")).train_forward is not None

@@ -15,7 +15,7 @@ _OPTIONS = {
     "precision": "precision", "device": "device", "train_list": "train_list", "val_list": "val_list",
     "val_patches": "val_patches", "centers_per_epoch": "centers_per_epoch", "max_steps": "max_steps",
     "time_limit": "time_limit", "checkpoint_minutes": "checkpoint_minutes", "sync_bn": "sync_bn",
-    "backend": "backend", "seed": "seed", "log_every": "log_every",
+    "backend": "backend", "compile": "compile", "seed": "seed", "log_every": "log_every",
 }
 
 
@@ -46,6 +46,8 @@ def add_commands(subparsers):
     p.add_argument("--sync-bn", action="store_true", default=None, help="SyncBatchNorm across GPUs under DDP")
     p.add_argument("--backend", choices=("native", "reference"), help="point ops: our kernels (default) or the "
                                                                       "pure-PyTorch references")
+    p.add_argument("--compile", action="store_true", default=None,
+                   help="torch.compile the model for the training steps (the first step compiles, a minute or so)")
     p.add_argument("--seed", type=int, help="seed of the centres, the initial weights and dropout (default 0)")
     p.add_argument("--log-every", type=int, help="steps between log lines (default 25)")
     p.add_argument("--model-option", action="append", metavar="KEY=VALUE",

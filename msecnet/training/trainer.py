@@ -56,6 +56,7 @@ class TrainConfig:
     checkpoint_minutes: float = 5.0
     sync_bn: bool = False
     backend: str = "native"
+    compile: bool = False                 # torch.compile the model for the training steps (not validation)
     seed: int = 0
     log_every: int = 25
     shard_bytes: int = ckpt.MAX_SHARD_BYTES
@@ -158,6 +159,9 @@ class Trainer:
             self.model, device_ids=[self.device.index] if self.device.type == "cuda" else None,
             gradient_as_bucket_view=True)
             if self.distributed else self.model)
+        # Inductor fuses the BatchNorms with their neighbours (a third of a step on the H100 otherwise);
+        # validation runs the plain module, so eval mode never triggers a second compilation.
+        self.train_forward = torch.compile(self.ddp) if cfg.compile else self.ddp
         self.resumed = state is not None
 
     # ------------------------------------------------------------------------------------- setup
@@ -341,7 +345,7 @@ class Trainer:
         with bar:
             while self.step < target:
                 xyz, gt, _ = self.train_data.patches(self.sampler.next(), cfg.patch_size)
-                loss = train_step(self.ddp, self.optimizer, xyz, gt, self.autocast)
+                loss = train_step(self.train_forward, self.optimizer, xyz, gt, self.autocast)
                 self.step += 1
                 running += loss
                 self.epoch_loss += torch.stack([loss.double(), torch.ones((), dtype=torch.float64, device=self.device)])
