@@ -258,17 +258,18 @@ def main(argv=None):
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     parser.add_argument("--json", help="write the rows and machine info to this file")
     parser.add_argument("--quick", action="store_true", help="fewer repeats and smaller reference slices")
-    parser.add_argument("--only", help="run only rows whose name contains this text (e.g. fps), with their (fwd+bwd) rows")
+    parser.add_argument("--only", help="run only rows whose name contains one of these comma-separated texts (e.g. "
+                                       "fps,edge_relu), with their (fwd+bwd) rows")
     args = parser.parse_args(argv)
     device = torch.device(args.device)
     bench = Bench(device, args.quick)
     wrap_per_patch(bench.peers)
     if args.only:  # a matching row keeps its "(fwd+bwd)" follower
-        original, last = bench.row, {"matched": False}
+        original, last, wanted = bench.row, {"matched": False}, args.only.split(",")
 
         def only_row(name, *a, **kw):
             if not name.startswith(" "):
-                last["matched"] = args.only in name
+                last["matched"] = any(text in name for text in wanted)
             return original(name, *a, **kw) if last["matched"] else None
         bench.row = only_row
     info = machine_info(device)
