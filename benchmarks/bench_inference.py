@@ -85,9 +85,10 @@ def sync(device):
         torch.cuda.synchronize(device)
 
 
-def time_config(points, model, device, precision, batch_size, warmup, repeats):
+def time_config(points, model, device, precision, batch_size, warmup, repeats, compile=False):
     """(median end-to-end seconds, median seconds per stage, normals of the last run)."""
-    run = dict(model=model, device=device, precision=precision, batch_size=batch_size, progress=False)
+    run = dict(model=model, device=device, precision=precision, batch_size=batch_size, progress=False,
+               compile=compile)
     for _ in range(warmup):
         estimate_normals(points, **run)
     totals = []
@@ -161,6 +162,8 @@ def main(argv=None):
     parser.add_argument("--weights", default=None, help="model for the accuracy cost (file or shipped name)")
     parser.add_argument("--accuracy-d-fused", type=int, default=1024, help="random model width when no weights ship")
     parser.add_argument("--no-accuracy", action="store_true", help="skip the accuracy cost of the precisions")
+    parser.add_argument("--compile", action="store_true",
+                        help="also time our backend with the network under torch.compile (compilation is warm-up)")
     parser.add_argument("--json", default=os.path.join(ROOT, "benchmarks", "results", "bench_inference.json"))
     parser.add_argument("--profile", metavar="FILE", help="write a kernel-by-kernel profile of the first native run")
     args = parser.parse_args(argv)
@@ -187,24 +190,27 @@ def main(argv=None):
         torch.manual_seed(0)
         model = MSECNet(d_fused=d).eval().to(device)  # speed does not depend on the weights
         for precision in precisions:
-            for backend in backends:
+            variants = [(b, False) for b in backends] + ([("native", True)] if args.compile and "native" in backends else [])
+            for backend, compiled in variants:
+                label = backend + ("+compile" if compiled else "")
                 repeats = args.repeats if backend == "native" else args.reference_repeats
                 if device.type == "cuda":  # each row's peak counts its own CUDA graph, not an earlier row's
                     graphs.clear_cache()
                     torch.cuda.empty_cache()
                     torch.cuda.reset_peak_memory_stats(device)
-                if backend == "native":
+                if backend == "native" and not compiled:
                     write_profile(args.profile, f"estimate_normals d_fused={d} {precision}, {len(points)} points",
                                   lambda: estimate_normals(points, model=model, device=device, precision=precision,
                                                            progress=False, batch_size=args.batch_size), device)
+                warmup = max(min(args.warmup, repeats), 1 if compiled else 0)  # compiling is warm-up
                 with ops.use_backend(backend):
-                    total, stages, _ = time_config(points, model, device, precision, args.batch_size,
-                                                   min(args.warmup, repeats), repeats)
-                results["runs"].append({"d_fused": d, "precision": precision, "backend": backend,
+                    total, stages, _ = time_config(points, model, device, precision, args.batch_size, warmup,
+                                                   repeats, compile=compiled)
+                results["runs"].append({"d_fused": d, "precision": precision, "backend": label,
                                         "end_to_end_s": total, **{s + "_s": v for s, v in stages.items()}})
                 if device.type == "cuda":  # reserved: a graph's activations live in its private pool
                     results["runs"][-1]["peak_gpu_gb"] = round(torch.cuda.max_memory_reserved(device) / 2**30, 2)
-                print(f"  d_fused={d} {precision} {backend}: {total * 1e3:.1f} ms", file=sys.stderr)
+                print(f"  d_fused={d} {precision} {label}: {total * 1e3:.1f} ms", file=sys.stderr)
     if not args.no_accuracy and len(precisions) > 1:
         model, label = load_accuracy_model(args.weights, args.accuracy_d_fused, device)
         with ops.use_backend(backends[0]):
@@ -229,7 +235,7 @@ def print_table(results):
     print("|---|---|---|---|---|---|---|---|---|")
     for r in results["runs"]:
         ref = reference.get((r["d_fused"], r["precision"]))
-        ratio = f"{ref / r['end_to_end_s']:.1f}x" if ref and r["backend"] == "native" else ""
+        ratio = f"{ref / r['end_to_end_s']:.1f}x" if ref and r["backend"].startswith("native") else ""
         stages = " | ".join(f"{r[s + '_s'] * 1e3:.1f}" for s in STAGES)
         print(f"| {r['d_fused']} | {r['precision']} | {r['backend']} | {r['end_to_end_s'] * 1e3:.1f} | {stages} "
               f"| {ratio} |")

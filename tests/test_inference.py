@@ -216,6 +216,16 @@ def test_cuda_graph_replays_equal_the_eager_forward(model, cloud, precision):
     graphs.clear_cache()
 
 
+def test_compiled_network_gives_the_eager_normals(model, cloud, device):
+    from msecnet.inference import graphs
+    run = dict(model=copy.deepcopy(model).to(device), device=device, patch_size=PATCH, batch_size=16, seed=5)
+    eager = estimate_normals(cloud, **run)
+    compiled = estimate_normals(cloud, compile=True, **run)  # on CUDA: compiled, then replayed as a graph
+    err = np.degrees(np.arccos(np.clip(np.abs((eager * compiled).sum(1)), 0, 1)))
+    assert np.median(err) < 1e-3 and err.max() < 0.1, (np.median(err), err.max())
+    graphs.clear_cache()
+
+
 def test_merge_mean_and_seed_change_the_result_but_not_the_contract(numpy_normals, model, cloud):
     normals = estimate_normals(cloud, model=model, device="cpu", patch_size=PATCH, seed=1, merge="mean")
     np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-6)

@@ -26,7 +26,7 @@ PATCH_CHUNK = 2048
 
 def estimate_normals(points, model=None, device=None, precision="fp32", batch_size=128, merge="ema",
                      seed=0, progress=None, oriented=False, viewpoint=None, patch_size=PATCH_SIZE,
-                     cuda_graphs=None, timings=None):
+                     cuda_graphs=None, compile=False, timings=None):
     """Unit normals (n, 3) of a point cloud, in the caller's type: a numpy array in gives a numpy
     array (float64 stays float64, else float32), a torch tensor gives a tensor of its dtype on its
     device.
@@ -49,6 +49,9 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
     cuda_graphs: replay the forward pass as a CUDA graph (`msecnet.inference.graphs`; the eager
         results up to rounding, less CPU time per batch). None = on CUDA with our kernels when the
         cloud takes at least 3 batches or this configuration was recorded before; False = always eager.
+    compile: run the network through torch.compile (inductor fuses the elementwise work around its
+        matrix products); the first call for a model and batch size compiles for about a minute, so
+        it pays off over many clouds or large ones. Equal to the eager results up to rounding.
     timings: optional dict that receives seconds per stage ("cover", "patches", "forward",
         "merge"), with device synchronisation between stages (for benchmarks; slightly slower).
     """
@@ -82,7 +85,8 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
                 centers = patch_cover(xyz, patch_size=patch_size, seed=seed)
             merger = NormalMerger(xyz.shape[0], device, merge)
             batches = range(0, centers.shape[0], batch_size)
-            forward = _BatchForward(model, precision, device, batch_size, patch_size, cuda_graphs, len(batches))
+            forward = _BatchForward(model, precision, device, batch_size, patch_size, cuda_graphs, compile,
+                                    len(batches))
             if progress is None:  # None lets the bar decide by whether stderr is a terminal
                 hide = True if len(batches) < _SHOW_BAR_FROM else None
             else:
@@ -178,14 +182,16 @@ def _forward(model, xyz, precision, device):
 
 
 class _BatchForward:
-    """The network on one batch of patches: eagerly, or replayed from a CUDA graph. With
-    `cuda_graphs` None, a graph is recorded on CUDA (with our kernels: the pure-PyTorch references
-    read offsets back to the host, which a capture forbids) for runs of at least 3 batches, right
-    after the first full batch has run eagerly as the warm-up; a recorded graph is reused."""
+    """The network on one batch of patches: eagerly (compiled or not), or replayed from a CUDA graph.
+    With `cuda_graphs` None, a graph is recorded on CUDA (with our kernels: the pure-PyTorch
+    references read offsets back to the host, which a capture forbids) for runs of at least 3
+    batches, right after the first full batch has run eagerly as the warm-up (and the compilation);
+    a recorded graph is reused."""
 
-    def __init__(self, model, precision, device, batch_size, patch_size, cuda_graphs, num_batches):
+    def __init__(self, model, precision, device, batch_size, patch_size, cuda_graphs, compile, num_batches):
         self.model, self.precision, self.device, self.batch_size = model, precision, device, batch_size
-        self.config = (batch_size, patch_size, precision, device)  # what a recorded graph is keyed on
+        self.net = torch.compile(model, dynamic=False) if compile else model
+        self.config = (batch_size, patch_size, precision, device, compile)  # what a recorded graph is keyed on
         usable = cuda_graphs is not False and device.type == "cuda" and _backend.native()
         self.graph = graphs.cached(model, *self.config) if usable else None
         self.record = usable and self.graph is None and (cuda_graphs or num_batches >= 3)
@@ -193,14 +199,14 @@ class _BatchForward:
     def __call__(self, xyz):
         if self.graph is not None:
             return self.graph(xyz)
-        raw = self.eager(self.model, xyz)
+        raw = self.eager(xyz)
         if self.record and xyz.shape[0] == self.batch_size:
             self.graph = graphs.capture(self.model, self.eager, *self.config)
             self.record = False
         return raw
 
-    def eager(self, model, xyz):
-        return _forward(model, xyz, self.precision, self.device)
+    def eager(self, xyz):
+        return _forward(self.net, xyz, self.precision, self.device)
 
 
 class _StageTimer:

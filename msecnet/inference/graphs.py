@@ -22,14 +22,15 @@ _cache = OrderedDict()
 
 
 class GraphedForward:
-    """`forward(model, xyz)` for xyz (P <= batch_size, patch_size, 3), recorded once and replayed."""
+    """`forward(xyz)` (the network `model`, maybe compiled) for xyz (P <= batch_size, patch_size, 3),
+    recorded once and replayed."""
 
     def __init__(self, model, forward, batch_size, patch_size, device):
         self.model = weakref.ref(model)
         self.input = torch.zeros(batch_size, patch_size, 3, device=device)
         self.graph = torch.cuda.CUDAGraph()
         with torch.cuda.graph(self.graph):
-            self.output = forward(model, self.input)
+            self.output = forward(self.input)
 
     def __call__(self, xyz):
         n = xyz.shape[0]
@@ -40,14 +41,14 @@ class GraphedForward:
         return self.output[:n]
 
 
-def _key(model, batch_size, patch_size, precision, device):
+def _key(model, batch_size, patch_size, precision, device, compiled):
     tensors = [t.data_ptr() for t in model.parameters()] + [t.data_ptr() for t in model.buffers()]
-    return id(model), tuple(tensors), batch_size, patch_size, precision, str(device)
+    return id(model), tuple(tensors), batch_size, patch_size, precision, str(device), compiled
 
 
-def cached(model, batch_size, patch_size, precision, device):
+def cached(model, batch_size, patch_size, precision, device, compiled):
     """The capture for this configuration if one was made before, else None."""
-    key = _key(model, batch_size, patch_size, precision, device)
+    key = _key(model, batch_size, patch_size, precision, device, compiled)
     entry = _cache.get(key)
     if entry is None or entry.model() is not model:
         return None
@@ -55,7 +56,7 @@ def cached(model, batch_size, patch_size, precision, device):
     return entry
 
 
-def capture(model, forward, batch_size, patch_size, precision, device):
+def capture(model, forward, batch_size, patch_size, precision, device, compiled):
     """Record a graph (the caller has run one eager batch as the warm-up); None if this model or
     build cannot be captured, after a warning, so inference goes on eagerly."""
     try:
@@ -63,7 +64,7 @@ def capture(model, forward, batch_size, patch_size, precision, device):
     except RuntimeError as exc:
         warnings.warn(f"msecnet: CUDA graph capture failed, running the forward eagerly ({exc})", RuntimeWarning)
         return None
-    _cache[_key(model, batch_size, patch_size, precision, device)] = entry
+    _cache[_key(model, batch_size, patch_size, precision, device, compiled)] = entry
     while len(_cache) > _CACHE_SIZE:
         _cache.popitem(last=False)
     return entry
