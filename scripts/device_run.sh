@@ -11,6 +11,7 @@ mkdir -p "$OUT" "$LOGS"
 export TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0} CUDA_HOME=${CUDA_HOME:-/usr/local/cuda}
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD MSECNET_SHARED=$PWD/.carry/shared
 log() { echo "== $(date +%T) $*"; }
+STARTED=$(date +%s)
 # What travels in .carry/ is xz-compressed (the working tree that travels is limited to 64 MiB).
 for a in .carry/*.tar.xz; do [ -f "$a" ] && tar xJf "$a" -C .carry; done
 
@@ -68,8 +69,13 @@ step_train() {
     echo "RESUME=1 but $run/checkpoints/last/index.json is missing: not training from scratch"; exit 1
   fi
   while [ -f data_cache/suite.writing ]; do sleep 2; done
+  # CALL_SECONDS: train until TRAIN_MARGIN seconds (start-up, last checkpoint, export, the copy back)
+  # before the call's limit, whatever the steps before took.
+  local minutes=${TRAIN_MINUTES:-6}
+  [ -n "${CALL_SECONDS:-}" ] && minutes=$(python -c "print(round(max(0.5, ($CALL_SECONDS - $(date +%s) + $STARTED - ${TRAIN_MARGIN:-100}) / 60), 2))")
+  log "training for $minutes min"
   python -m msecnet.cli train data_cache/suite --out "$run" $resume --d-fused "${D_FUSED:-512}" ${TRAIN_ARGS:-} \
-    --precision "${PRECISION:-tf32}" --device "${TRAIN_DEVICE:-cuda}" --time-limit "${TRAIN_MINUTES:-6}" --checkpoint-minutes 3
+    --precision "${PRECISION:-tf32}" --device "${TRAIN_DEVICE:-cuda}" --time-limit "$minutes" --checkpoint-minutes 3
   cp "$run/log.jsonl" "$LOGS/${RUN:-d512}_log.jsonl"
   mkdir -p "$OUT/${RUN:-d512}_last" && cp "$run"/checkpoints/last/* "$OUT/${RUN:-d512}_last/"
 }
