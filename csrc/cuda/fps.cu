@@ -186,11 +186,12 @@ __global__ void __launch_bounds__(THREADS)
 }
 
 // A segment too large for one block's registers gets a cluster of CLUSTER blocks (Hopper, fp32
-// distances), each holding a contiguous 1/CLUSTER of it. A round is one block argmax, then each
-// block publishes its candidate (distance, row, coordinates) in its shared memory, one cluster
-// barrier, and every warp reads the CLUSTER candidates through distributed shared memory and
-// reduces them itself. Candidates are double-buffered by round parity: a block cannot write round
-// r + 2's candidate before every block has passed round r + 1's barrier, after its reads of round r.
+// distances), each holding a contiguous 1/CLUSTER of it. A round has one barrier: every warp
+// publishes its candidate (coordinates, distance, row) in its block's shared memory, one cluster
+// barrier, then every warp reads all CLUSTER x WARPS candidates through distributed shared memory
+// and reduces them itself. Candidates are double-buffered by round parity: a warp cannot write
+// round r + 2's candidate before every block has passed round r + 1's barrier, after its reads of
+// round r.
 template <typename scalar_t, int THREADS, int PPT>
 __global__ void __launch_bounds__(THREADS)
     fps_cluster_kernel(const scalar_t* __restrict__ points, int64_t num_points, const int32_t* __restrict__ offsets,
@@ -204,14 +205,12 @@ __global__ void __launch_bounds__(THREADS)
   float* sx = reinterpret_cast<float*>(smem);
   float* sy = sx + CAP;
   float* sz = sy + CAP;
-  __shared__ float red_d[2][WARPS];
-  __shared__ int red_i[2][WARPS];
-  __shared__ float4 cand[2];  // (x, y, z, distance) of the block's farthest row
-  __shared__ int cand_i[2];
+  __shared__ float4 cand[2][WARPS];  // (x, y, z, distance) of each warp's farthest row
+  __shared__ int cand_i[2][WARPS];
 
   const cg::cluster_group cluster = cg::this_cluster();
   const int rank = static_cast<int>(cluster.block_rank()), blocks = static_cast<int>(cluster.num_blocks());
-  const int tid = threadIdx.x, lane = tid % 32;
+  const int tid = threadIdx.x, lane = tid % 32, warp = tid / 32;
   // The plan is the same in every block of the cluster; rank 0 writes its -1 rows.
   const Segment seg = plan_segment(blockIdx.x / blocks, num_points, offsets, sample_offsets, num_segments,
                                    total_samples, start, out, rank == 0, tid, THREADS);
@@ -221,8 +220,10 @@ __global__ void __launch_bounds__(THREADS)
   const scalar_t* p = points + 3 * static_cast<int64_t>(seg.begin);
   ThreadPoints<scalar_t, float, THREADS, PPT> pts{{}, {}, {}, {}, p, scratch + seg.begin, lo, hi, tid};
   pts.load(sx, sy, sz);
-  __syncthreads();
+  __syncthreads();  // a lane may read a row another thread of its warp loaded into shared memory
 
+  const int total = blocks * WARPS;  // candidates per round, at most 32 lanes x kPerLane
+  constexpr int kPerLane = 16 * WARPS / 32 > 0 ? 16 * WARPS / 32 : 1;
   int cur = start;
   float cx = static_cast<float>(p[3 * cur]), cy = static_cast<float>(p[3 * cur + 1]), cz = static_cast<float>(p[3 * cur + 2]);
   for (int r = 0;; ++r) {
@@ -232,26 +233,33 @@ __global__ void __launch_bounds__(THREADS)
     float bd;
     int bi;
     pts.fold(cx, cy, cz, bd, bi);
-    block_argmax<float, WARPS>(bd, bi, red_d, red_i, buf);
-    if (tid == 0) {
+    warp_argmax(bd, bi);
+    if (lane == 0) {
       float bx = 0, by = 0, bz = 0;
       if (bi != INT_MAX) pts.coords(bi, sx, sy, sz, bx, by, bz);
-      cand[buf] = make_float4(bx, by, bz, bd);
-      cand_i[buf] = bi;
+      cand[buf][warp] = make_float4(bx, by, bz, bd);
+      cand_i[buf][warp] = bi;
     }
     cluster.sync();
-    float4 c = make_float4(0, 0, 0, -1);
-    int ci = INT_MAX;
-    if (lane < blocks) {
-      c = *cluster.map_shared_rank(&cand[buf], lane);
-      ci = *cluster.map_shared_rank(&cand_i[buf], lane);
+    // Lane l reduces candidates l, l + 32, ... (block c / WARPS, warp c % WARPS), then the warp.
+    float4 best = make_float4(0, 0, 0, -1);
+    int best_i = INT_MAX;
+#pragma unroll
+    for (int j = 0; j < kPerLane; ++j) {
+      const int c = lane + 32 * j;
+      if (c < total) {
+        const float4 v = cluster.map_shared_rank(&cand[buf][0], c / WARPS)[c % WARPS];
+        const int vi = cluster.map_shared_rank(&cand_i[buf][0], c / WARPS)[c % WARPS];
+        if (v.w > best.w || (v.w == best.w && vi < best_i)) best = v, best_i = vi;
+      }
     }
-    float wd = c.w;
-    int wi = ci;
+    float wd = best.w;
+    int wi = best_i;
     warp_argmax(wd, wi);
-    const int src = __ffs(__ballot_sync(0xffffffffu, ci == wi && lane < blocks)) - 1;  // the lane that holds it
+    const int src = __ffs(__ballot_sync(0xffffffffu, best_i == wi)) - 1;  // a lane that holds it
     cur = wi;
-    cx = __shfl_sync(0xffffffffu, c.x, src), cy = __shfl_sync(0xffffffffu, c.y, src), cz = __shfl_sync(0xffffffffu, c.z, src);
+    cx = __shfl_sync(0xffffffffu, best.x, src), cy = __shfl_sync(0xffffffffu, best.y, src);
+    cz = __shfl_sync(0xffffffffu, best.z, src);
   }
   cluster.sync();  // no block leaves while another may still read its candidates
 #endif
@@ -276,12 +284,12 @@ void launch(const at::Tensor& points, const at::Tensor& offsets, const at::Tenso
 }
 
 // Segments beyond one block's registers: a cluster of 16 blocks each (8 where 16 cannot be
-// scheduled), 1024 threads x 8 rows per block, so clouds up to 131 072 (65 536) points stay on
-// chip. Returns false where no cluster can run (before Hopper); the one-block kernel runs then.
+// scheduled), 256 threads x 32 rows per block (few warps: a round is mostly synchronisation), so
+// clouds up to 131 072 (65 536) points stay on chip. Returns false where no cluster can run (before Hopper); the one-block kernel runs then.
 template <typename scalar_t>
 bool launch_cluster(const at::Tensor& points, const at::Tensor& offsets, const at::Tensor& sample_offsets,
                     int64_t total_samples, int64_t start, at::Tensor& scratch, at::Tensor& out, cudaStream_t stream) {
-  constexpr int THREADS = 1024, PPT = 8;
+  constexpr int THREADS = 256, PPT = 32;
   int device = 0, major = 0;
   C10_CUDA_CHECK(cudaGetDevice(&device));
   C10_CUDA_CHECK(cudaDeviceGetAttribute(&major, cudaDevAttrComputeCapabilityMajor, device));
