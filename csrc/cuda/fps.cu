@@ -295,6 +295,10 @@ bool launch_cluster(const at::Tensor& points, const at::Tensor& offsets, const a
   C10_CUDA_CHECK(cudaDeviceGetAttribute(&major, cudaDevAttrComputeCapabilityMajor, device));
   if (major < 9) return false;
   auto kernel = fps_cluster_kernel<scalar_t, THREADS, PPT>;
+  // A build without a Hopper target runs PTX of an older one, where the kernel body is empty.
+  cudaFuncAttributes attributes;
+  C10_CUDA_CHECK(cudaFuncGetAttributes(&attributes, kernel));
+  if (attributes.ptxVersion < 90) return false;
   const int smem = 3 * sizeof(float) * THREADS * PPT;
   C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, smem));
   C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeNonPortableClusterSizeAllowed, 1));
