@@ -151,17 +151,23 @@ __device__ __forceinline__ void block_argmax(acc_t& bd, int& bi, acc_t (*red_d)[
   warp_argmax(bd, bi);
 }
 
+// The block's resident coordinates: three arrays of CAP in dynamic shared memory.
+template <typename acc_t, int CAP>
+struct SharedCoords {
+  acc_t *x, *y, *z;
+  __device__ SharedCoords() {
+    extern __shared__ __align__(16) unsigned char smem[];
+    x = reinterpret_cast<acc_t*>(smem), y = x + CAP, z = y + CAP;
+  }
+};
+
 template <typename scalar_t, typename acc_t, int THREADS, int PPT>
 __global__ void __launch_bounds__(THREADS)
     fps_kernel(const scalar_t* __restrict__ points, int64_t num_points, const int32_t* __restrict__ offsets,
                const int32_t* __restrict__ sample_offsets, int64_t num_segments, int64_t total_samples,
                int start, acc_t* __restrict__ scratch, int64_t* __restrict__ out) {
-  constexpr int CAP = THREADS * PPT;
   constexpr int WARPS = THREADS / 32;
-  extern __shared__ __align__(16) unsigned char smem[];
-  acc_t* sx = reinterpret_cast<acc_t*>(smem);
-  acc_t* sy = sx + CAP;
-  acc_t* sz = sy + CAP;
+  const SharedCoords<acc_t, THREADS * PPT> resident;
   __shared__ acc_t red_d[2][WARPS];
   __shared__ int red_i[2][WARPS];
 
@@ -171,7 +177,7 @@ __global__ void __launch_bounds__(THREADS)
   if (seg.rows == 0) return;
   const scalar_t* p = points + 3 * static_cast<int64_t>(seg.begin);
   ThreadPoints<scalar_t, acc_t, THREADS, PPT> pts{{}, {}, {}, {}, p, scratch + seg.begin, 0, seg.n, tid};
-  pts.load(sx, sy, sz);
+  pts.load(resident.x, resident.y, resident.z);
   __syncthreads();
 
   int cur = start;
@@ -179,7 +185,7 @@ __global__ void __launch_bounds__(THREADS)
     if (tid == 0) seg.out[r] = seg.begin + cur;
     if (r + 1 >= seg.rows) break;
     acc_t cx, cy, cz, bd;
-    pts.coords(cur, sx, sy, sz, cx, cy, cz);
+    pts.coords(cur, resident.x, resident.y, resident.z, cx, cy, cz);
     pts.fold(cx, cy, cz, bd, cur);
     block_argmax<acc_t, WARPS>(bd, cur, red_d, red_i, r & 1);
   }
@@ -199,12 +205,8 @@ __global__ void __launch_bounds__(THREADS)
                        int start, float* __restrict__ scratch, int64_t* __restrict__ out) {
 #if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
   namespace cg = cooperative_groups;
-  constexpr int CAP = THREADS * PPT;
   constexpr int WARPS = THREADS / 32;
-  extern __shared__ __align__(16) unsigned char smem[];
-  float* sx = reinterpret_cast<float*>(smem);
-  float* sy = sx + CAP;
-  float* sz = sy + CAP;
+  const SharedCoords<float, THREADS * PPT> resident;
   __shared__ float4 cand[2][WARPS];  // (x, y, z, distance) of each warp's farthest row
   __shared__ int cand_i[2][WARPS];
 
@@ -219,7 +221,7 @@ __global__ void __launch_bounds__(THREADS)
   const int lo = min(seg.n, rank * part), hi = min(seg.n, lo + part);
   const scalar_t* p = points + 3 * static_cast<int64_t>(seg.begin);
   ThreadPoints<scalar_t, float, THREADS, PPT> pts{{}, {}, {}, {}, p, scratch + seg.begin, lo, hi, tid};
-  pts.load(sx, sy, sz);
+  pts.load(resident.x, resident.y, resident.z);
   __syncthreads();  // a lane may read a row another thread of its warp loaded into shared memory
 
   const int total = blocks * WARPS;  // candidates per round, at most 32 lanes x kPerLane
@@ -236,7 +238,7 @@ __global__ void __launch_bounds__(THREADS)
     warp_argmax(bd, bi);
     if (lane == 0) {
       float bx = 0, by = 0, bz = 0;
-      if (bi != INT_MAX) pts.coords(bi, sx, sy, sz, bx, by, bz);
+      if (bi != INT_MAX) pts.coords(bi, resident.x, resident.y, resident.z, bx, by, bz);
       cand[buf][warp] = make_float4(bx, by, bz, bd);
       cand_i[buf][warp] = bi;
     }
