@@ -267,23 +267,27 @@ def test_native_backend_equals_reference(device, backbone, dtype, train_mode, rt
 
 
 def test_compiled_model_equals_the_eager_model(device):
-    # `msecnet train --compile`: our ops' fake kernels and autograd formulas under inductor. float64
-    # training mode on the CPU (see above for why not float32); float32 eval mode on CUDA. The 3-NN
-    # weights are float32 in every dtype and inductor rounds them differently (~1e-7 relative), which
-    # training-mode BatchNorm carries to ~1e-7 of the output; a wrong formula would be O(1). Patches of
-    # 320 points: with 96 a near-tie in a max over neighbours can flip and move its gradient.
+    # `msecnet train --compile`: our ops' fake kernels and autograd formulas under inductor; a wrong
+    # formula would be off by O(1). float64 training mode on the CPU (see above for why not float32):
+    # the 3-NN weights are float32 in every dtype and inductor rounds them differently (~1e-7
+    # relative), which training-mode BatchNorm carries to ~1e-7 of the output. float32 eval mode on
+    # CUDA: another summation order, and near-ties of the maxima over neighbours that may flip and send
+    # a gradient to another neighbour, left the gradients 1.1e-4 apart on an H100 (53566a6; outputs
+    # within 1e-4). Patches of 320 points: with 96, a near-tie flips even in float64.
     why = _native_missing(device.type)
     if why:
         pytest.skip(why)
-    dtype, train_mode, rtol = (torch.float64, True, 1e-6) if device.type == "cpu" else (torch.float32, False, 1e-4)
+    cpu = device.type == "cpu"
+    dtype, train_mode = (torch.float64, True) if cpu else (torch.float32, False)
+    rtol_output, rtol_grad = (1e-6, 1e-6) if cpu else (1e-4, 1e-3)
     torch.manual_seed(10)
     model = MSECNet(256, dropout=0.0).to(device, dtype).train(train_mode)
     xyz = _patches(4, 320, seed=10).to(device, dtype)
     target = F.normalize(torch.randn(4, 320, 3), dim=-1).to(device, dtype)
     pred_e, grads_e = _run(model, xyz, target)
     pred_c, grads_c = _run(torch.compile(model, fullgraph=True), xyz, target)
-    _assert_rel_close(pred_c, pred_e, "output", rtol)
-    _assert_rel_close(_flat(grads_c), _flat(grads_e), "gradients", rtol)
+    _assert_rel_close(pred_c, pred_e, "output", rtol_output)
+    _assert_rel_close(_flat(grads_c), _flat(grads_e), "gradients", rtol_grad)
 
 
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
