@@ -259,3 +259,17 @@ def test_compile_option_compiles_the_training_forward_only(data_dir, tmp_path):
     assert trainer.train_forward is not trainer.model
     assert trainer.train_forward._orig_mod is trainer.model
     assert Trainer(_config(data_dir, tmp_path / "eager")).train_forward is not None
+
+
+def test_cli_compile_switch(data_dir, tmp_path, monkeypatch):
+    from msecnet.cli import main
+    from msecnet.training import commands
+    seen = []
+
+    def fake_train(config, resume=False):
+        seen.append(config.compile)
+        return dict.fromkeys(("reason", "step", "epoch", "total_steps", "train_loss", "val_loss", "val_rmse_deg"))
+    monkeypatch.setattr(commands, "train", fake_train)
+    for flags in ([], ["--compile"], ["--no-compile"]):
+        assert main(["train", data_dir, "--out", str(tmp_path / "run"), *flags]) == 0
+    assert seen == [False, True, False]

@@ -1,4 +1,5 @@
 """`msecnet train` and `msecnet export-weights`."""
+import argparse
 import dataclasses
 import json
 import os
@@ -46,8 +47,9 @@ def add_commands(subparsers):
     p.add_argument("--sync-bn", action="store_true", default=None, help="SyncBatchNorm across GPUs under DDP")
     p.add_argument("--backend", choices=("native", "reference"), help="point ops: our kernels (default) or the "
                                                                       "pure-PyTorch references")
-    p.add_argument("--compile", action="store_true", default=None,
-                   help="torch.compile the model for the training steps (the first step compiles, a minute or so)")
+    p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
+                   help="torch.compile the model for the training steps (the first step compiles, a minute or "
+                        "so); a resumed run keeps its setting unless given")
     p.add_argument("--seed", type=int, help="seed of the centres, the initial weights and dropout (default 0)")
     p.add_argument("--log-every", type=int, help="steps between log lines (default 25)")
     p.add_argument("--model-option", action="append", metavar="KEY=VALUE",
