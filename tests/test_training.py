@@ -258,7 +258,8 @@ def test_compile_option_compiles_the_training_forward_only(data_dir, tmp_path):
     trainer = Trainer(_config(data_dir, tmp_path / "run", compile=True))
     assert trainer.train_forward is not trainer.model
     assert trainer.train_forward._orig_mod is trainer.model
-    assert Trainer(_config(data_dir, tmp_path / "eager")).train_forward is not None
+    eager = Trainer(_config(data_dir, tmp_path / "eager"))
+    assert eager.train_forward is eager.model
 
 
 def test_cli_compile_switch(data_dir, tmp_path, monkeypatch):

@@ -159,8 +159,8 @@ class Trainer:
             self.model, device_ids=[self.device.index] if self.device.type == "cuda" else None,
             gradient_as_bucket_view=True)
             if self.distributed else self.model)
-        # Inductor fuses the BatchNorms with their neighbours (a third of a step on the H100 otherwise);
-        # validation runs the plain module, so eval mode never triggers a second compilation.
+        # Meant to let inductor fuse the BatchNorms (a third of an eager step on the H100) with their
+        # neighbours; validation runs the plain module, so eval mode never triggers a second compilation.
         self.train_forward = torch.compile(self.ddp) if cfg.compile else self.ddp
         self.resumed = state is not None
 
