@@ -146,14 +146,13 @@ def main(argv=None):
     rows = []
     for d_fused in args.d_fused:
         for precision in args.precision:
-            for backend in args.backend:
+            variants = [(b, False) for b in args.backend] + [("native", True)] * (args.compile and "native" in args.backend)
+            for backend, compiled in variants:
                 try:
-                    rows.append(bench_one(data, d_fused, precision, backend, args, device))
-                except RuntimeError as exc:  # e.g. no kernels for this device in this build
-                    rows.append({"d_fused": d_fused, "precision": precision, "backend": backend, "error": str(exc)})
-                print(json.dumps(rows[-1]), file=sys.stderr)
-            if args.compile and "native" in args.backend:
-                rows.append(bench_one(data, d_fused, precision, "native", args, device, compiled=True))
+                    rows.append(bench_one(data, d_fused, precision, backend, args, device, compiled))
+                except RuntimeError as exc:  # no kernels for this device in this build; an inductor failure
+                    rows.append({"d_fused": d_fused, "precision": precision,
+                                 "backend": backend + ("+compile" if compiled else ""), "error": str(exc)[-300:]})
                 print(json.dumps(rows[-1]), file=sys.stderr)
     by_key = {(r["d_fused"], r["precision"], r["backend"]): r for r in rows}
     for r in rows:

@@ -73,8 +73,21 @@ step_train() {
   # before the call's limit, whatever the steps before took.
   local minutes=${TRAIN_MINUTES:-6}
   [ -n "${CALL_SECONDS:-}" ] && minutes=$(python -c "print(round(max(0.5, ($CALL_SECONDS - $(date +%s) + $STARTED - ${TRAIN_MARGIN:-100}) / 60), 2))")
-  log "training for $minutes min"
-  python -m msecnet.cli train data_cache/suite --out "$run" $resume --d-fused "${D_FUSED:-512}" ${TRAIN_ARGS:-} \
+  # TRAIN_COMPILE=auto: --compile when the bench-train step of this call timed the compiled step of
+  # this width and precision at least 3 % faster than the eager one.
+  local compile=""
+  if [ "${TRAIN_COMPILE:-}" = auto ] && [ -f "$LOGS/bench_train.json" ]; then
+    compile=$(python - "$LOGS/bench_train.json" "${D_FUSED:-512}" "${PRECISION:-tf32}" <<'PY'
+import json, sys
+rows = {r["backend"]: r.get("ms_per_iter") for r in json.load(open(sys.argv[1]))["rows"]
+        if r["d_fused"] == int(sys.argv[2]) and r["precision"] == sys.argv[3]}
+eager, compiled = rows.get("native"), rows.get("native+compile")
+print("--compile" if eager and compiled and compiled < 0.97 * eager else "")
+PY
+)
+  fi
+  log "training for $minutes min ${compile}"
+  python -m msecnet.cli train data_cache/suite --out "$run" $resume --d-fused "${D_FUSED:-512}" ${TRAIN_ARGS:-} $compile \
     --precision "${PRECISION:-tf32}" --device "${TRAIN_DEVICE:-cuda}" --time-limit "$minutes" --checkpoint-minutes 3
   cp "$run/log.jsonl" "$LOGS/${RUN:-d512}_log.jsonl"
   mkdir -p "$OUT/${RUN:-d512}_last" && cp "$run"/checkpoints/last/* "$OUT/${RUN:-d512}_last/"
