@@ -258,8 +258,35 @@ def test_compile_option_compiles_the_training_forward_only(data_dir, tmp_path):
     trainer = Trainer(_config(data_dir, tmp_path / "run", compile=True))
     assert trainer.train_forward is not trainer.model
     assert trainer.train_forward._orig_mod is trainer.model
-    eager = Trainer(_config(data_dir, tmp_path / "eager"))
+    eager = Trainer(_config(data_dir, tmp_path / "eager", compile=False))
     assert eager.train_forward is eager.model
+    default = Trainer(_config(data_dir, tmp_path / "default"))  # compile=None: compiled on CUDA only
+    assert (default.train_forward is default.model) == (default.device.type != "cuda")
+
+
+def _failing_compile(calls):
+    def forward(xyz):
+        calls.append(xyz.shape)
+        raise torch._dynamo.exc.TorchDynamoException("no inductor toolchain here")
+    return forward
+
+
+def test_a_default_compile_that_fails_trains_eagerly(data_dir, tmp_path, capsys):
+    trainer = Trainer(_config(data_dir, tmp_path / "run", max_steps=3))
+    calls = []
+    trainer.train_forward = _failing_compile(calls)  # what a machine without a working inductor gives
+    trainer.run()
+    assert len(calls) == 1 and trainer.train_forward is trainer.model and trainer.step == 3
+    assert "torch.compile failed" in capsys.readouterr().err
+    events = [json.loads(line)["event"] for line in open(tmp_path / "run" / "log.jsonl")]
+    assert "compile_failed" in events
+
+
+def test_an_explicit_compile_that_fails_is_an_error(data_dir, tmp_path):
+    trainer = Trainer(_config(data_dir, tmp_path / "run", max_steps=3, compile=True))
+    trainer.train_forward = _failing_compile([])
+    with pytest.raises(torch._dynamo.exc.TorchDynamoException, match="no inductor toolchain"):
+        trainer.run()
 
 
 def test_cli_compile_switch(data_dir, tmp_path, monkeypatch):
@@ -273,4 +300,4 @@ def test_cli_compile_switch(data_dir, tmp_path, monkeypatch):
     monkeypatch.setattr(commands, "train", fake_train)
     for flags in ([], ["--compile"], ["--no-compile"]):
         assert main(["train", data_dir, "--out", str(tmp_path / "run"), *flags]) == 0
-    assert seen == [False, True, False]
+    assert seen == [None, True, False]  # not given: the trainer decides by the device

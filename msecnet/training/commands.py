@@ -49,7 +49,8 @@ def add_commands(subparsers):
                                                                       "pure-PyTorch references")
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
                    help="torch.compile the model for the training steps (the first step compiles, a minute or "
-                        "so); a resumed run keeps its setting unless given")
+                        "so; default: on CUDA, falling back to eager if compiling fails); a resumed run keeps its "
+                        "setting unless given")
     p.add_argument("--seed", type=int, help="seed of the centres, the initial weights and dropout (default 0)")
     p.add_argument("--log-every", type=int, help="steps between log lines (default 25)")
     p.add_argument("--model-option", action="append", metavar="KEY=VALUE",

@@ -56,7 +56,8 @@ class TrainConfig:
     checkpoint_minutes: float = 5.0
     sync_bn: bool = False
     backend: str = "native"
-    compile: bool = False                 # torch.compile the model for the training steps (not validation)
+    compile: Optional[bool] = None        # torch.compile the training steps (not validation); None: on CUDA
+    #                                       with our kernels (d512 bf16 on an H100: 49.9 ms a step, eager 61.3)
     seed: int = 0
     log_every: int = 25
     shard_bytes: int = ckpt.MAX_SHARD_BYTES
@@ -159,10 +160,27 @@ class Trainer:
             self.model, device_ids=[self.device.index] if self.device.type == "cuda" else None,
             gradient_as_bucket_view=True)
             if self.distributed else self.model)
-        # Meant to let inductor fuse the BatchNorms (a third of an eager step on the H100) with their
-        # neighbours; validation runs the plain module, so eval mode never triggers a second compilation.
-        self.train_forward = torch.compile(self.ddp) if cfg.compile else self.ddp
+        # Inductor fuses the BatchNorms (a third of an eager step on the H100) with their neighbours;
+        # validation runs the plain module, so eval mode never triggers a second compilation.
+        compiled = cfg.compile if cfg.compile is not None else (self.device.type == "cuda" and cfg.backend == "native")
+        self.train_forward = torch.compile(self.ddp) if compiled else self.ddp
         self.resumed = state is not None
+
+    def _train_step(self, xyz, gt):
+        try:
+            return train_step(self.train_forward, self.optimizer, xyz, gt, self.autocast)
+        except torch._dynamo.exc.TorchDynamoException as exc:
+            # Compiling needs a working inductor toolchain; when compiling was only the default, a
+            # machine without one trains eagerly instead of failing (--compile makes it an error).
+            if self.config.compile is not None or self.train_forward is self.ddp:
+                raise
+            error = f"{type(exc).__name__}: {exc}"[:500]
+            self.log({"event": "compile_failed", "step": self.step, "error": error})
+            if self.is_main:
+                print(f"msecnet train: torch.compile failed ({error}); training eagerly (--no-compile skips "
+                      "compiling, --compile makes this an error)", file=sys.stderr)
+            self.train_forward = self.ddp
+            return train_step(self.ddp, self.optimizer, xyz, gt, self.autocast)
 
     # ------------------------------------------------------------------------------------- setup
     def _setup_device(self):
@@ -345,7 +363,7 @@ class Trainer:
         with bar:
             while self.step < target:
                 xyz, gt, _ = self.train_data.patches(self.sampler.next(), cfg.patch_size)
-                loss = train_step(self.train_forward, self.optimizer, xyz, gt, self.autocast)
+                loss = self._train_step(xyz, gt)
                 self.step += 1
                 running += loss
                 self.epoch_loss += torch.stack([loss.double(), torch.ones((), dtype=torch.float64, device=self.device)])
