@@ -7,6 +7,19 @@ import time
 import torch
 
 
+def time_back_to_back(fn, device="cpu", repeats=5):
+    """Mean seconds of `fn()` over `repeats` calls issued back to back with one sync at the end, the
+    way a training loop runs them: the host queues the next call while the device works (which
+    `time_call`, timing each call from an idle device, leaves out)."""
+    sync = torch.cuda.synchronize if torch.device(device).type == "cuda" else (lambda: None)
+    sync()
+    start = time.perf_counter()
+    for _ in range(repeats):
+        fn()
+    sync()
+    return (time.perf_counter() - start) / repeats
+
+
 def time_call(fn, device="cpu", repeats=5, warmup=1, budget_s=None):
     """Median seconds of `fn()` over `repeats` runs after `warmup` runs. With `budget_s`, stops
     repeating once that much time has been spent (at least one timed run)."""

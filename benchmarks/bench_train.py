@@ -13,6 +13,11 @@ the step's cost depends on the cloud sizes, not on the shapes.
 `--compile` adds rows for the native step with the model under torch.compile (inductor fuses the
 BatchNorm statistics, activations and casts that eager mode runs as separate kernels); the first
 step, which compiles, is timed apart.
+
+Two times per row: `ms_per_iter`, the median of single steps each timed from an idle device, and
+`back_to_back_ms`, the mean over steps issued one after another with one sync at the end, as
+`msecnet train` runs them (the host prepares the next step while the device computes). The
+protocol projection uses the second.
 """
 import argparse
 import json
@@ -27,7 +32,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, ".."))
 sys.path.insert(0, HERE)
 
-from _timing import time_call, write_profile  # noqa: E402
+from _timing import time_back_to_back, time_call, write_profile  # noqa: E402
 from msecnet import ops  # noqa: E402
 from msecnet.model import MSECNet  # noqa: E402
 from msecnet.training.dataset import EpochSampler, PackedClouds  # noqa: E402
@@ -73,7 +78,7 @@ def bench_one(data, d_fused, precision, backend, args, device, compiled=False):
     forward = torch.compile(model) if compiled else model
     label = backend + ("+compile" if compiled else "")
     optimizer = torch.optim.AdamW(model.parameters(), lr=2e-3, weight_decay=1e-4, fused=device.type == "cuda")
-    sampler = EpochSampler(data.num_points, args.batch_size * (args.warmup + args.iters + 1), args.batch_size, seed=0,
+    sampler = EpochSampler(data.num_points, args.batch_size * (args.warmup + 2 * args.iters + 1), args.batch_size, seed=0,
                            device=device)
 
     def patches():
@@ -98,19 +103,21 @@ def bench_one(data, d_fused, precision, backend, args, device, compiled=False):
             write_profile(args.profile, f"training step d_fused={d_fused} {precision}, batch {args.batch_size}",
                           step, device)
         median = time_call(step, device, repeats=args.iters, warmup=args.warmup) * 1e3
+        back_to_back = time_back_to_back(step, device, repeats=args.iters) * 1e3
         data_median = time_call(patches, device, repeats=args.iters, warmup=1) * 1e3
     except torch.cuda.OutOfMemoryError:
         return {"d_fused": d_fused, "precision": precision, "backend": label, "error": "out of memory"}
     finally:
         ops.set_backend("native")
     row = {"d_fused": d_fused, "precision": precision, "backend": label, "ms_per_iter": round(median, 2),
+           "back_to_back_ms": round(back_to_back, 2),
            "it_per_s": round(1e3 / median, 2), "data_ms": round(data_median, 2)}
     if compile_s is not None:
         row["first_step_s"] = compile_s
     if device.type == "cuda":
         row["peak_mem_gb"] = round(torch.cuda.max_memory_allocated(device) / 2**30, 2)
     if args.batch_size == 128 and args.patch_size == 700:  # the protocol's sizes: project the whole run
-        row["protocol_minutes"] = round(PROTOCOL_STEPS * median / 6e4, 1)
+        row["protocol_minutes"] = round(PROTOCOL_STEPS * back_to_back / 6e4, 1)
         if d_fused in TARGET_MS:
             row["target_ms"] = TARGET_MS[d_fused]
     return row
@@ -160,7 +167,7 @@ def main(argv=None):
         if r["backend"] == "native" and "ms_per_iter" in r and ref and "ms_per_iter" in ref:
             r["speedup_vs_reference"] = round(ref["ms_per_iter"] / r["ms_per_iter"], 2)
     device_name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu ({torch.get_num_threads()} threads)"
-    header = f"{'d_fused':>7} {'precision':>9} {'backend':>14} {'ms/it':>8} {'it/s':>7} {'data ms':>8} " \
+    header = f"{'d_fused':>7} {'precision':>9} {'backend':>14} {'ms/it':>8} {'b2b ms':>8} {'it/s':>7} {'data ms':>8} " \
              f"{'150 ep min':>10} {'target':>7} {'peak GB':>8} {'x ref':>6}"
     print(f"training step, batch {args.batch_size} x {args.patch_size} points, {args.clouds} clouds x {args.points} "
           f"points, {device_name}, torch {torch.__version__}")
@@ -169,7 +176,7 @@ def main(argv=None):
         if "error" in r:
             print(f"{r['d_fused']:>7} {r['precision']:>9} {r['backend']:>14}  {r['error'][:80]}")
             continue
-        print(f"{r['d_fused']:>7} {r['precision']:>9} {r['backend']:>14} {r['ms_per_iter']:>8.2f} {r['it_per_s']:>7.2f} "
+        print(f"{r['d_fused']:>7} {r['precision']:>9} {r['backend']:>14} {r['ms_per_iter']:>8.2f} {r['back_to_back_ms']:>8.2f} {r['it_per_s']:>7.2f} "
               f"{r['data_ms']:>8.2f} {r.get('protocol_minutes', '-'):>10} {r.get('target_ms', '-'):>7} "
               f"{r.get('peak_mem_gb', '-'):>8} {r.get('speedup_vs_reference', '-'):>6}")
     result = {"device": device_name, "torch": torch.__version__, "batch_size": args.batch_size,
