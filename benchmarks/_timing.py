@@ -70,4 +70,9 @@ def profile_table(fn, device="cpu", steps=3, row_limit=30):
         if cuda:
             torch.cuda.synchronize()
     sort_by = "self_cuda_time_total" if cuda else "self_cpu_time_total"
-    return f"{steps} calls\n" + prof.key_averages().table(sort_by=sort_by, row_limit=row_limit, max_name_column_width=70)
+    averages = prof.key_averages()
+    table = averages.table(sort_by=sort_by, row_limit=row_limit, max_name_column_width=70)
+    # The ranges estimate_normals marks per stage: host time against the device time of their kernels.
+    stages = [f"{e.key}: host {e.cpu_time_total / 1e3 / steps:.2f} ms, kernels {e.device_time_total / 1e3 / steps:.2f} ms "
+              f"per call" for e in averages if e.key.startswith("msecnet.stage.")]
+    return f"{steps} calls\n" + table + "".join(f"\n{line}" for line in stages)

@@ -209,22 +209,27 @@ class _BatchForward:
         return _forward(self.net, xyz, self.precision, self.device)
 
 
+STAGE_PREFIX = "msecnet.stage."
+
+
 class _StageTimer:
-    """Accumulates seconds per stage into a dict, synchronising the device so each stage's work is
-    counted where it ran; does nothing without a dict."""
+    """Marks each stage as a profiler range ("msecnet.stage.NAME", which a profile sums per stage) and,
+    given a dict, accumulates seconds per stage into it, synchronising the device so each stage's
+    work is counted where it ran."""
 
     def __init__(self, timings, device):
         self.timings, self.device = timings, device
 
     @contextlib.contextmanager
     def __call__(self, name):
-        if self.timings is None:
+        with torch.profiler.record_function(STAGE_PREFIX + name):
+            if self.timings is None:
+                yield
+                return
+            self._sync()
+            start = time.perf_counter()
             yield
-            return
-        self._sync()
-        start = time.perf_counter()
-        yield
-        self._sync()
+            self._sync()
         self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - start
 
     def _sync(self):
