@@ -56,8 +56,9 @@ class TrainConfig:
     checkpoint_minutes: float = 5.0
     sync_bn: bool = False
     backend: str = "native"
-    compile: Optional[bool] = None        # torch.compile the training steps (not validation); None: on CUDA
-    #                                       with our kernels (d512 bf16 on an H100: 49.9 ms a step, eager 61.3)
+    # torch.compile the training steps (not validation); None: on CUDA with our kernels, where it measured
+    # 49.9 ms a d512 bf16 step against 61.3 eager on an H100
+    compile: Optional[bool] = None
     seed: int = 0
     log_every: int = 25
     shard_bytes: int = ckpt.MAX_SHARD_BYTES
