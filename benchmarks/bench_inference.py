@@ -26,10 +26,10 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _timing import write_profile  # noqa: E402
+from _timing import time_call, write_profile  # noqa: E402
 
 from msecnet import io, ops
-from msecnet.inference import PRECISIONS, estimate_normals, graphs
+from msecnet.inference import PRECISIONS, estimate_normals, graphs, patch_cover
 from msecnet.model import MSECNet
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -107,6 +107,26 @@ def time_config(points, model, device, precision, batch_size, warmup, repeats, c
     return statistics.median(totals), {s: statistics.median(v) for s, v in stages.items()}, normals
 
 
+def time_cover(points, device, settings, repeats):
+    """Median seconds of `patch_cover` alone per FIRST:MAX candidate setting; every setting must give
+    the default's centres."""
+    xyz = torch.as_tensor(points, dtype=torch.float64, device=device)
+    xyz = (xyz - (xyz.amin(0) + xyz.amax(0)) / 2).float()  # as estimate_normals centres the cloud
+    expected = patch_cover(xyz)
+    rows = []
+    for setting in settings:
+        first, cap = (int(v) for v in setting.split(":"))
+
+        def cover():
+            return patch_cover(xyz, first_candidates=first, max_candidates=cap)
+        if not torch.equal(cover(), expected):
+            raise AssertionError(f"the cover with candidates {setting} differs from the default's")
+        rows.append({"first_candidates": first, "max_candidates": cap, "centres": expected.numel(),
+                     "cover_s": time_call(cover, device, repeats=repeats, warmup=1)})
+        print(f"  cover, candidates {setting}: {rows[-1]['cover_s'] * 1e3:.1f} ms", file=sys.stderr)
+    return rows
+
+
 def angle_rmse(a, b):
     a = a / np.linalg.norm(a, axis=1, keepdims=True)
     b = b / np.linalg.norm(b, axis=1, keepdims=True)
@@ -166,6 +186,8 @@ def main(argv=None):
                         help="also time our backend with the network under torch.compile (compilation is warm-up)")
     parser.add_argument("--json", default=os.path.join(ROOT, "benchmarks", "results", "bench_inference.json"))
     parser.add_argument("--profile", metavar="FILE", help="write a kernel-by-kernel profile of the first native run")
+    parser.add_argument("--cover-candidates", nargs="+", metavar="FIRST:MAX", default=[],
+                        help="also time the patch cover alone with these candidate counts (default 128:512)")
     args = parser.parse_args(argv)
 
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -211,6 +233,8 @@ def main(argv=None):
                 if device.type == "cuda":  # reserved: a graph's activations live in its private pool
                     results["runs"][-1]["peak_gpu_gb"] = round(torch.cuda.max_memory_reserved(device) / 2**30, 2)
                 print(f"  d_fused={d} {precision} {label}: {total * 1e3:.1f} ms", file=sys.stderr)
+    if args.cover_candidates:
+        results["cover"] = time_cover(points, device, args.cover_candidates, args.repeats)
     if not args.no_accuracy and len(precisions) > 1:
         model, label = load_accuracy_model(args.weights, args.accuracy_d_fused, device)
         with ops.use_backend(backends[0]):
@@ -239,6 +263,9 @@ def print_table(results):
         stages = " | ".join(f"{r[s + '_s'] * 1e3:.1f}" for s in STAGES)
         print(f"| {r['d_fused']} | {r['precision']} | {r['backend']} | {r['end_to_end_s'] * 1e3:.1f} | {stages} "
               f"| {ratio} |")
+    for row in results.get("cover", []):
+        print(f"cover alone, candidates {row['first_candidates']}:{row['max_candidates']}: "
+              f"{row['cover_s'] * 1e3:.1f} ms ({row['centres']} centres)")
     if "accuracy" in results:
         acc = results["accuracy"]
         print(f"\naccuracy cost, angle RMSE vs fp32 (deg), {acc['data']}, model {acc['model']}:")

@@ -70,7 +70,9 @@ def test_batched_cover_equals_sequential_definition(shape, seed, device):
     expected = cover_reference(points, patch_size=patch_size, seed=seed)
     assert torch.equal(patch_cover(points, patch_size=patch_size, seed=seed), expected)
     # the number of candidates per pass changes the work, never the cover
-    assert torch.equal(patch_cover(points, patch_size=patch_size, seed=seed, max_candidates=3), expected)
+    for first, cap in ((3, 3), (1, 7), (2048, 4096)):
+        assert torch.equal(patch_cover(points, patch_size=patch_size, seed=seed, first_candidates=first,
+                                       max_candidates=cap), expected)
 
 
 def test_cover_with_more_duplicates_than_a_patch():

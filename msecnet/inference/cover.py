@@ -74,9 +74,11 @@ def cover_reference(points, patch_size=PATCH_SIZE, seed=0):
     return torch.cat(centers)
 
 
-def patch_cover(points, patch_size=PATCH_SIZE, seed=0, max_candidates=512):
+def patch_cover(points, patch_size=PATCH_SIZE, seed=0, first_candidates=128, max_candidates=512):
     """The same cover as `cover_reference`, many centres per pass (see the module docstring).
-    Returns int64 centre rows in selection order, on the points' device."""
+    Returns int64 centre rows in selection order, on the points' device. The candidate counts (the
+    first pass's, and the cap of later ones, which take twice what the pass before accepted) trade
+    passes against the size of each pass's kNN and table; any values give the same cover."""
     _check(points, patch_size)
     n, inner = points.shape[0], inner_size(patch_size)
     device = points.device
@@ -84,7 +86,7 @@ def patch_cover(points, patch_size=PATCH_SIZE, seed=0, max_candidates=512):
     covered = torch.zeros(n, dtype=torch.bool, device=device)
     slot = torch.full((n,), -1, dtype=torch.int64, device=device)  # a row's place among the candidates
     chosen = []
-    candidates = 128  # adapted to what the last pass accepted; any value gives the same cover
+    candidates = first_candidates
     while True:
         order = torch.sort(potential, stable=True).indices  # (potential, index) order
         m = min(candidates, n)
