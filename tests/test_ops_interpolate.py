@@ -83,8 +83,9 @@ def test_inverse_distance_weights():
 def test_three_nn_interpolate_dense(device, seed):
     query, ref = torch.rand(2, 17, 3, device=device), torch.rand(2, 9, 3, device=device)
     feat = torch.randn(2, 9, 5, device=device)
-    with mops.use_backend("reference"):  # kNN may not be native yet; interpolate is checked above
-        out = mops.three_nn_interpolate(query, ref, feat)
+    out = mops.three_nn_interpolate(query, ref, feat)  # our kNN and interpolation kernels
+    with mops.use_backend("reference"):
+        torch.testing.assert_close(mops.three_nn_interpolate(query, ref, feat), out)
     d = torch.cdist(query.double(), ref.double())
     dist, nn = d.topk(3, largest=False)
     w = 1.0 / (dist + 1e-8)
