@@ -4,6 +4,9 @@
 #pragma once
 #include <ATen/ATen.h>
 
+#include <cstdint>
+#include <limits>
+
 #include "common.h"
 
 namespace msecnet {
@@ -47,13 +50,16 @@ struct InverseMap {
 // backward passes visit, for every output row r, the slots pointing at r in ascending slot order and
 // sum them in registers. The map is built with ATen ops on the keys' device: a stable sort (slots of
 // one key keep ascending order) and row pointers by binary search. Negative keys (-1 = no neighbour)
-// are parked past the last bucket and never visited.
+// are parked past the last bucket and never visited. The sort takes 32-bit keys where the rows fit:
+// a radix sort's passes scale with the key width (on the CPU too: half the time of 64-bit keys).
 inline InverseMap inverse_map(const at::Tensor& keys, int64_t num_buckets) {
   const at::Tensor flat = keys.reshape(-1);
-  const at::Tensor parked = at::where(flat < 0, at::full({}, num_buckets, flat.options()), flat);
+  const bool narrow = num_buckets < std::numeric_limits<int32_t>::max();
+  const at::Tensor key = narrow ? flat.to(at::kInt) : flat;
+  const at::Tensor parked = at::where(key < 0, at::full({}, num_buckets, key.options()), key);
   auto [sorted, order] = at::sort(parked, /*stable=*/true, /*dim=*/0, /*descending=*/false);
-  at::Tensor row_ptr = at::searchsorted(sorted, at::arange(num_buckets + 1, flat.options()));
-  return {order.contiguous(), row_ptr.contiguous()};
+  at::Tensor row_ptr = at::searchsorted(sorted, at::arange(num_buckets + 1, key.options()));
+  return {order.contiguous(), row_ptr.contiguous()};  // searchsorted gives int64 positions
 }
 
 // Number of valid (>= 0) entries of each idx row, at least 1: the divisor of a neighbour mean.
