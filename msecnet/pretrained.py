@@ -64,10 +64,20 @@ def load_weights(path, device="cpu"):
     return model.eval().to(device)
 
 
-def load_pretrained(name=None, device="cpu"):
-    """The shipped model `name` (default: the best shipped one), in eval mode on `device`."""
+def _shipped_path(name):
     names = available()
     name = name or (DEFAULT_NAME if DEFAULT_NAME in names else (names[0] if names else DEFAULT_NAME))
     if name not in names:
         raise ValueError(f"no shipped weights named {name!r}; available: {names or 'none'}")
-    return load_weights(os.path.join(WEIGHTS_DIR, name + ".pt"), device=device)
+    return os.path.join(WEIGHTS_DIR, name + ".pt")
+
+
+def load_pretrained(name=None, device="cpu"):
+    """The shipped model `name` (default: the best shipped one), in eval mode on `device`."""
+    return load_weights(_shipped_path(name), device=device)
+
+
+def shipped_sha256(name=None):
+    """sha256 of the shipped weights file `name` (default: the best shipped one), from its card."""
+    with open(os.path.splitext(_shipped_path(name))[0] + ".json") as f:
+        return json.load(f)["sha256"]

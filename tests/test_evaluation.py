@@ -112,6 +112,48 @@ def test_evaluate_command_writes_report_json_and_pictures(protocol_dir, tmp_path
     assert (tmp_path / "out" / "renders" / "torus_analytic_noise_white_1.00e-01.png").is_file()
 
 
+def test_an_interrupted_evaluation_resumes_from_the_kept_scores(protocol_dir, tmp_path, monkeypatch):
+    root, names = protocol_dir
+    run = dict(lists=["testset_no_noise"], method="pca", k=10, show_progress=False, done_dir=str(tmp_path / "kept"))
+    first, first_points = evaluation.evaluate(root, **run)
+    scored = []
+    real = evaluation.evaluate_cloud
+
+    def counting(points, *args, **kwargs):
+        scored.append(len(points))
+        return real(points, *args, **kwargs)
+    monkeypatch.setattr(evaluation, "evaluate_cloud", counting)
+    again, again_points = evaluation.evaluate(root, reuse=True, **run)
+    assert scored == [] and again == first  # every cloud taken from what the first run kept
+    for cloud, (errors, query, points) in first_points.items():
+        np.testing.assert_array_equal(again_points[cloud][0], errors)
+        np.testing.assert_array_equal(again_points[cloud][1], query)
+    # a kept file that cannot be read is scored again; another k is another setting
+    broken = evaluation._kept_path(run["done_dir"], names["testset_no_noise"][0])
+    with open(broken, "wb") as f:
+        f.write(b"not a zip")
+    evaluation.evaluate(root, reuse=True, **run)
+    assert len(scored) == 1
+    evaluation.evaluate(root, reuse=True, **dict(run, k=11))
+    assert len(scored) == 1 + len(names["testset_no_noise"])
+
+
+def test_evaluate_command_resume_and_progress_lines(protocol_dir, tmp_path, capsys):
+    root, names = protocol_dir
+    args = ["evaluate", root, "--method", "pca", "--k", "12", "--list", "testset_no_noise", "--no-figures",
+            "--out", str(tmp_path / "out")]
+    assert main(args) == 0
+    err = capsys.readouterr().err  # no terminal here: one line per cloud instead of a bar
+    assert f"1/{len(names['testset_no_noise'])} " in err and "RMSE" in err
+    assert len(os.listdir(tmp_path / "out" / "clouds")) == len(names["testset_no_noise"])
+    report_md = (tmp_path / "out" / "report.md").read_text()
+    assert main(args + ["--resume"]) == 0
+    assert (tmp_path / "out" / "report.md").read_text() == report_md
+    capsys.readouterr()
+    assert main(["evaluate", root, "--method", "pca", "--resume"]) == 2
+    assert "--resume needs --out" in capsys.readouterr().err
+
+
 def test_real_pcpnet_layout(shared_dir, tmp_path):
     """The genuine files: lists present, most listed clouds absent or without ground truth; the
     armadillo (trimmed to 100 evaluation points to stay fast on the reference kNN) is scored."""

@@ -3,8 +3,12 @@ PCPNet-like suite, any subset of their lists) or on a user's folder of clouds wi
 
 `predict_normals` is the one place where a method name becomes normals; `msecnet evaluate` and
 `msecnet predict` both go through it."""
+import hashlib
+import json
 import os
+import sys
 import time
+import zipfile
 
 import numpy as np
 
@@ -90,6 +94,62 @@ def load_cloud(data_dir, name):
     return shape.points, shape.normals, shape.pidx
 
 
+# ------------------------------------------------------------------- scores kept for a resume
+def _setting(method, k, device, full_cloud, model_kwargs):
+    """A digest of everything that decides a cloud's score besides the cloud: the method and its
+    options, the device type, and the network's weights (the shipped default's sha256 when none is
+    given)."""
+    import torch
+    digest = hashlib.sha256(repr((method, k, torch.device(device).type if device else None, full_cloud)).encode())
+    for key, value in sorted(model_kwargs.items()):
+        if isinstance(value, torch.nn.Module):
+            for tensor_name, tensor in value.state_dict().items():
+                digest.update(tensor_name.encode())
+                digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+        else:
+            digest.update(repr((key, value)).encode())
+    if method == "msecnet" and "model" not in model_kwargs:
+        from ..pretrained import shipped_sha256
+        digest.update(shipped_sha256().encode())
+    return digest.hexdigest()
+
+
+def _cloud_stamp(data_dir, name, setting):
+    """The setting digest extended by the size and modification time of the cloud's files."""
+    digest = hashlib.sha256(setting.encode())
+    for path in (name, name + ".xyz", name + ".normals", name + ".pidx", os.path.splitext(name)[0] + ".pidx"):
+        full = os.path.join(data_dir, path)
+        if os.path.isfile(full):
+            st = os.stat(full)
+            digest.update(repr((path, st.st_size, st.st_mtime_ns)).encode())
+    return digest.hexdigest()
+
+
+def _kept_path(done_dir, name):
+    return os.path.join(done_dir, name.replace(os.sep, "_") + ".npz")
+
+
+def _keep(done_dir, name, stamp, kept):
+    result, errors, query, points = kept
+    os.makedirs(done_dir, exist_ok=True)
+    io.atomic_write(_kept_path(done_dir, name), lambda f: np.savez(
+        f, stamp=np.array(stamp), result=np.array(json.dumps(result)), errors=errors, query=query, points=points),
+        overwrite=True)
+
+
+def _load_kept(done_dir, name, stamp):
+    """(result, errors, query, points) kept for this stamp, or None (absent, stale or unreadable)."""
+    try:
+        with np.load(_kept_path(done_dir, name)) as kept:
+            if str(kept["stamp"]) != stamp:
+                return None
+            result = json.loads(str(kept["result"]))
+            result["pgp"] = {t: result["pgp"][str(t)] for t in metrics.PGP_THRESHOLDS}  # JSON keys are text
+            return result, kept["errors"], kept["query"], kept["points"]
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile):
+        return None
+
+
 # ------------------------------------------------------------------------------- the protocol
 def evaluate_cloud(points, normals, pidx, method, k=None, device=None, full_cloud=False, **model_kwargs):
     """Score one cloud on its evaluation indices (all points when it has none). The classical
@@ -107,27 +167,42 @@ def evaluate_cloud(points, normals, pidx, method, k=None, device=None, full_clou
 
 
 def evaluate(data_dir, lists=None, method="pca", k=None, device=None, show_progress=True, full_cloud=False,
-             **model_kwargs):
+             done_dir=None, reuse=False, **model_kwargs):
     """Run the protocol: per shape RMSE and PGP on its evaluation indices, per list the mean over its
     shapes, and the average of the six protocol lists when all six were scored. Returns
     (results dict, {cloud: (errors, indices, points)}) ; clouds without ground truth are skipped and
-    named under each list's "skipped"."""
+    named under each list's "skipped". With `done_dir`, each cloud's score is kept there as soon as
+    it is done; with `reuse` as well, a score kept by a run with the same method, settings, model
+    and cloud files is taken instead of scoring that cloud again (an interrupted run resumes)."""
     from ..utils import progress
     plan = resolve_lists(data_dir, lists)
     shapes, per_point, skipped = {}, {}, {}
     names = list(dict.fromkeys(n for clouds in plan.values() for n in clouds))
-    for name in progress(names, desc=f"evaluate {method}", unit="cloud", disable=None if show_progress else True):
-        try:
-            points, normals, pidx = load_cloud(data_dir, name)
-        except FileNotFoundError as exc:
-            skipped[name] = f"missing: {exc}"
-            continue
-        if normals is None:
-            skipped[name] = "no ground-truth normals"
-            continue
-        result, errors, query = evaluate_cloud(points, normals, pidx, method, k, device, full_cloud, **model_kwargs)
-        shapes[name] = result
-        per_point[name] = (errors.astype(np.float32), query, points[query])
+    setting = _setting(method, k, device, full_cloud, model_kwargs) if done_dir else None
+    bar_shown = show_progress and sys.stderr.isatty()
+    for i, name in enumerate(progress(names, desc=f"evaluate {method}", unit="cloud",
+                                      disable=None if show_progress else True)):
+        stamp = setting and _cloud_stamp(data_dir, name, setting)
+        kept = _load_kept(done_dir, name, stamp) if reuse and stamp else None
+        if kept is None:
+            try:
+                points, normals, pidx = load_cloud(data_dir, name)
+            except FileNotFoundError as exc:
+                skipped[name] = f"missing: {exc}"
+                continue
+            if normals is None:
+                skipped[name] = "no ground-truth normals"
+                continue
+            result, errors, query = evaluate_cloud(points, normals, pidx, method, k, device, full_cloud,
+                                                   **model_kwargs)
+            kept = result, errors.astype(np.float32), query, points[query]
+            if stamp:
+                _keep(done_dir, name, stamp, kept)
+        shapes[name] = kept[0]
+        per_point[name] = kept[1:]
+        if show_progress and not bar_shown:  # no terminal for a bar (a log file): one line per cloud
+            print(f"evaluate {method}: {i + 1}/{len(names)} {name}: RMSE {kept[0]['rmse']:.2f} deg "
+                  f"({kept[0]['seconds']:.1f} s)", file=sys.stderr, flush=True)
     list_results = {}
     for list_name, clouds in plan.items():
         scored = [c for c in clouds if c in shapes]

@@ -45,8 +45,11 @@ def run_evaluate(args):
     if args.method in ("pca", "jet") and k is None:
         from ..baselines import DEFAULT_K
         k = DEFAULT_K[args.method]
+    if args.resume and not args.out:
+        raise ValueError("--resume needs --out: the folder where the interrupted run kept its scores")
+    done_dir = os.path.join(args.out, "clouds") if args.out else None  # each cloud's score, as it is done
     results, per_point = evaluate(args.data_dir, args.list, args.method, k, default_device(args),
-                                  **model_kwargs(args))
+                                  done_dir=done_dir, reuse=args.resume, **model_kwargs(args))
     if not results["shapes"]:
         raise RuntimeError(f"none of the listed clouds in {args.data_dir} has ground-truth normals to score")
     print(report.table_markdown([results], seconds=True))
@@ -76,4 +79,7 @@ def add_commands(subparsers):
     e.add_argument("--json", default=None, help="write the results as JSON (per-point errors beside it)")
     e.add_argument("--out", default=None, help="folder for report.md, results.json, errors.npz and PNG figures")
     e.add_argument("--no-figures", action="store_true", help="skip the PGP curves and error renders")
+    e.add_argument("--resume", action="store_true",
+                   help="reuse the scores an earlier run with the same --out, method, settings, weights and "
+                        "cloud files kept in OUT/clouds/ (each cloud is kept there as it is done)")
     e.set_defaults(func=run_evaluate)
