@@ -113,6 +113,7 @@ step_eval() {
       --out "$LOGS/eval_$name" > "$LOGS/eval_$name.log" 2>&1
     python -m msecnet.cli evaluate data_cache/pcpnet_genuine --method msecnet --weights "$weights" --device cuda \
       --out "$LOGS/eval_${name}_pcpnet" > "$LOGS/eval_${name}_pcpnet.log" 2>&1
+    rm -rf "$LOGS/eval_$name/clouds" "$LOGS/eval_${name}_pcpnet/clouds"  # the resume files: too big to bring back
     tail -n 4 "$LOGS/eval_$name.log" "$LOGS/eval_${name}_pcpnet.log"
   done
 }
