@@ -72,7 +72,10 @@ def profile_table(fn, device="cpu", steps=3, row_limit=30):
     sort_by = "self_cuda_time_total" if cuda else "self_cpu_time_total"
     averages = prof.key_averages()
     table = averages.table(sort_by=sort_by, row_limit=row_limit, max_name_column_width=70)
-    # The ranges estimate_normals marks per stage: host time against the device time of their kernels.
+    # The ranges estimate_normals marks per stage: host time against the device time of their kernels
+    # (the CPU-side entry of each range; the profiler also lists its span on the GPU apart).
+    from msecnet.inference.estimate import STAGE_PREFIX
+    from torch.autograd import DeviceType
     stages = [f"{e.key}: host {e.cpu_time_total / 1e3 / steps:.2f} ms, kernels {e.device_time_total / 1e3 / steps:.2f} ms "
-              f"per call" for e in averages if e.key.startswith("msecnet.stage.")]
+              f"per call" for e in averages if e.key.startswith(STAGE_PREFIX) and e.device_type == DeviceType.CPU]
     return f"{steps} calls\n" + table + "".join(f"\n{line}" for line in stages)

@@ -187,7 +187,8 @@ def main(argv=None):
     parser.add_argument("--json", default=os.path.join(ROOT, "benchmarks", "results", "bench_inference.json"))
     parser.add_argument("--profile", metavar="FILE", help="write a kernel-by-kernel profile of the first native run")
     parser.add_argument("--cover-candidates", nargs="+", metavar="FIRST:MAX", default=[],
-                        help="also time the patch cover alone with these candidate counts (default 128:512)")
+                        help="also time the patch cover alone with these candidate counts (patch_cover's "
+                             "default is 128:512)")
     args = parser.parse_args(argv)
 
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))

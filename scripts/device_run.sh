@@ -73,16 +73,18 @@ step_train() {
   # before the call's limit, whatever the steps before took.
   local minutes=${TRAIN_MINUTES:-6}
   [ -n "${CALL_SECONDS:-}" ] && minutes=$(python -c "print(round(max(0.5, ($CALL_SECONDS - $(date +%s) + $STARTED - ${TRAIN_MARGIN:-100}) / 60), 2))")
-  # TRAIN_COMPILE=auto: --compile when the bench-train step of this call timed the compiled step of
-  # this width and precision at least 3 % faster than the eager one.
+  # TRAIN_COMPILE=auto: --compile when the bench-train step of this call timed the compiled steps of
+  # this width and precision (back to back, as training runs them) at least 3 % faster than the
+  # eager ones, else --no-compile; without such rows the trainer's default stands.
   local compile=""
   if [ "${TRAIN_COMPILE:-}" = auto ] && [ -f "$LOGS/bench_train.json" ]; then
     compile=$(python - "$LOGS/bench_train.json" "${D_FUSED:-512}" "${PRECISION:-tf32}" <<'PY'
 import json, sys
-rows = {r["backend"]: r.get("ms_per_iter") for r in json.load(open(sys.argv[1]))["rows"]
+rows = {r["backend"]: r.get("back_to_back_ms", r.get("ms_per_iter")) for r in json.load(open(sys.argv[1]))["rows"]
         if r["d_fused"] == int(sys.argv[2]) and r["precision"] == sys.argv[3]}
 eager, compiled = rows.get("native"), rows.get("native+compile")
-print("--compile" if eager and compiled and compiled < 0.97 * eager else "")
+if eager and compiled:
+    print("--compile" if compiled < 0.97 * eager else "--no-compile")
 PY
 )
   fi

@@ -138,6 +138,18 @@ def test_an_interrupted_evaluation_resumes_from_the_kept_scores(protocol_dir, tm
     assert len(scored) == 1 + len(names["testset_no_noise"])
 
 
+def test_the_kept_scores_are_stamped_with_the_weights():
+    import torch
+
+    from msecnet.model import MSECNet
+    torch.manual_seed(0)
+    model = MSECNet(d_fused=32)
+    stamp = evaluation._setting("msecnet", None, "cpu", False, {"model": model})
+    assert stamp == evaluation._setting("msecnet", None, "cpu", False, {"model": model})
+    assert stamp != evaluation._setting("msecnet", None, "cpu", False, {"model": model.to(torch.bfloat16)})
+    assert stamp != evaluation._setting("msecnet", None, "cuda", False, {"model": model})
+
+
 def test_evaluate_command_resume_and_progress_lines(protocol_dir, tmp_path, capsys):
     root, names = protocol_dir
     args = ["evaluate", root, "--method", "pca", "--k", "12", "--list", "testset_no_noise", "--no-figures",

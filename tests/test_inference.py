@@ -218,6 +218,13 @@ def test_cuda_graph_replays_equal_the_eager_forward(model, cloud, precision):
     graphs.clear_cache()
 
 
+def test_cover_candidate_counts_must_be_positive():
+    points = torch.rand(200, 3)
+    for bad in (dict(first_candidates=0), dict(max_candidates=-3), dict(max_candidates=2.5)):
+        with pytest.raises(ValueError, match="must be a positive integer"):
+            patch_cover(points, patch_size=20, **bad)
+
+
 def test_compiled_network_gives_the_eager_normals(model, cloud, device):
     from msecnet.inference import graphs
     run = dict(model=copy.deepcopy(model).to(device), device=device, patch_size=PATCH, batch_size=16, seed=5)

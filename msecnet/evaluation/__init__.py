@@ -96,16 +96,19 @@ def load_cloud(data_dir, name):
 
 # ------------------------------------------------------------------- scores kept for a resume
 def _setting(method, k, device, full_cloud, model_kwargs):
-    """A digest of everything that decides a cloud's score besides the cloud: the method and its
-    options, the device type, and the network's weights (the shipped default's sha256 when none is
-    given)."""
+    """A digest of everything that decides a cloud's score besides the cloud: the package version,
+    the method and its options, the device type, and the network's weights (the shipped default's
+    sha256 when none is given)."""
     import torch
-    digest = hashlib.sha256(repr((method, k, torch.device(device).type if device else None, full_cloud)).encode())
+
+    from .. import __version__
+    digest = hashlib.sha256(repr((__version__, method, k, torch.device(device).type if device else None,
+                                  full_cloud)).encode())
     for key, value in sorted(model_kwargs.items()):
         if isinstance(value, torch.nn.Module):
             for tensor_name, tensor in value.state_dict().items():
-                digest.update(tensor_name.encode())
-                digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+                digest.update(repr((tensor_name, tensor.dtype, tuple(tensor.shape))).encode())
+                digest.update(tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
         else:
             digest.update(repr((key, value)).encode())
     if method == "msecnet" and "model" not in model_kwargs:

@@ -49,6 +49,12 @@ def potential_increments(dist2, inner):
     return (w * POTENTIAL_ONE).round().long()
 
 
+def _check_candidates(first_candidates, max_candidates):
+    for name, value in (("first_candidates", first_candidates), ("max_candidates", max_candidates)):
+        if not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+
+
 def _check(points, patch_size):
     if not isinstance(points, torch.Tensor) or points.dim() != 2 or points.shape[1] != 3:
         raise ValueError(f"points must be a tensor of shape (n, 3), got {getattr(points, 'shape', type(points))}")
@@ -80,6 +86,7 @@ def patch_cover(points, patch_size=PATCH_SIZE, seed=0, first_candidates=128, max
     first pass's, and the cap of later ones, which take twice what the pass before accepted) trade
     passes against the size of each pass's kNN and table; any values give the same cover."""
     _check(points, patch_size)
+    _check_candidates(first_candidates, max_candidates)
     n, inner = points.shape[0], inner_size(patch_size)
     device = points.device
     potential = initial_potential(n, seed, device)
