@@ -146,8 +146,8 @@ def test_the_kept_scores_are_stamped_with_the_weights():
     model = MSECNet(d_fused=32)
     stamp = evaluation._setting("msecnet", None, "cpu", False, {"model": model})
     assert stamp == evaluation._setting("msecnet", None, "cpu", False, {"model": model})
-    assert stamp != evaluation._setting("msecnet", None, "cpu", False, {"model": model.to(torch.bfloat16)})
     assert stamp != evaluation._setting("msecnet", None, "cuda", False, {"model": model})
+    assert stamp != evaluation._setting("msecnet", None, "cpu", False, {"model": model.to(torch.bfloat16)})
 
 
 def test_evaluate_command_resume_and_progress_lines(protocol_dir, tmp_path, capsys):
