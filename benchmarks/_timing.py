@@ -7,6 +7,16 @@ import time
 import torch
 
 
+def variant_label(backend, compiled):
+    """A benchmark row's backend name: "native", "reference", or "native+compile"."""
+    return backend + ("+compile" if compiled else "")
+
+
+def backend_variants(backends, compile):
+    """(backend, compiled) per row: each backend as it is, then ours under torch.compile when asked."""
+    return [(b, False) for b in backends] + ([("native", True)] if compile and "native" in backends else [])
+
+
 def time_back_to_back(fn, device="cpu", repeats=5):
     """Mean seconds of `fn()` over `repeats` calls issued back to back with one sync at the end, the
     way a training loop runs them: the host queues the next call while the device works (which

@@ -26,10 +26,11 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _timing import time_call, write_profile  # noqa: E402
+from _timing import backend_variants, time_call, variant_label, write_profile  # noqa: E402
 
 from msecnet import io, ops
 from msecnet.inference import PRECISIONS, estimate_normals, graphs, patch_cover
+from msecnet.inference.estimate import centred
 from msecnet.model import MSECNet
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -110,8 +111,7 @@ def time_config(points, model, device, precision, batch_size, warmup, repeats, c
 def time_cover(points, device, settings, repeats):
     """Median seconds of `patch_cover` alone per FIRST:MAX candidate setting; every setting must give
     the default's centres."""
-    xyz = torch.as_tensor(points, dtype=torch.float64, device=device)
-    xyz = (xyz - (xyz.amin(0) + xyz.amax(0)) / 2).float()  # as estimate_normals centres the cloud
+    xyz = centred(points, device)  # the cloud as estimate_normals covers it
     expected = patch_cover(xyz)
     rows = []
     for setting in settings:
@@ -213,9 +213,8 @@ def main(argv=None):
         torch.manual_seed(0)
         model = MSECNet(d_fused=d).eval().to(device)  # speed does not depend on the weights
         for precision in precisions:
-            variants = [(b, False) for b in backends] + ([("native", True)] if args.compile and "native" in backends else [])
-            for backend, compiled in variants:
-                label = backend + ("+compile" if compiled else "")
+            for backend, compiled in backend_variants(backends, args.compile):
+                label = variant_label(backend, compiled)
                 repeats = args.repeats if backend == "native" else args.reference_repeats
                 if device.type == "cuda":  # each row's peak counts its own CUDA graph, not an earlier row's
                     graphs.clear_cache()

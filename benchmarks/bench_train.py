@@ -32,7 +32,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, ".."))
 sys.path.insert(0, HERE)
 
-from _timing import time_back_to_back, time_call, write_profile  # noqa: E402
+from _timing import backend_variants, time_back_to_back, time_call, variant_label, write_profile  # noqa: E402
 from msecnet import ops  # noqa: E402
 from msecnet.model import MSECNet  # noqa: E402
 from msecnet.training.dataset import EpochSampler, PackedClouds  # noqa: E402
@@ -76,7 +76,7 @@ def bench_one(data, d_fused, precision, backend, args, device, compiled=False):
     torch.manual_seed(0)
     model = MSECNet(d_fused=d_fused).to(device).train()
     forward = torch.compile(model) if compiled else model
-    label = backend + ("+compile" if compiled else "")
+    label = variant_label(backend, compiled)
     optimizer = torch.optim.AdamW(model.parameters(), lr=2e-3, weight_decay=1e-4, fused=device.type == "cuda")
     sampler = EpochSampler(data.num_points, args.batch_size * (args.warmup + 2 * args.iters + 1), args.batch_size, seed=0,
                            device=device)
@@ -153,13 +153,12 @@ def main(argv=None):
     rows = []
     for d_fused in args.d_fused:
         for precision in args.precision:
-            variants = [(b, False) for b in args.backend] + [("native", True)] * (args.compile and "native" in args.backend)
-            for backend, compiled in variants:
+            for backend, compiled in backend_variants(args.backend, args.compile):
                 try:
                     rows.append(bench_one(data, d_fused, precision, backend, args, device, compiled))
                 except RuntimeError as exc:  # no kernels for this device in this build; an inductor failure
                     rows.append({"d_fused": d_fused, "precision": precision,
-                                 "backend": backend + ("+compile" if compiled else ""), "error": str(exc)[-300:]})
+                                 "backend": variant_label(backend, compiled), "error": str(exc)[-300:]})
                 print(json.dumps(rows[-1]), file=sys.stderr)
     by_key = {(r["d_fused"], r["precision"], r["backend"]): r for r in rows}
     for r in rows:

@@ -120,17 +120,19 @@ step_eval() {
     tail -n 4 "$LOGS/eval_$name.log" "$LOGS/eval_${name}_pcpnet.log"
   done
 }
-step_bench-infer() {
-  python benchmarks/bench_inference.py --device cuda --d-fused ${INFER_WIDTHS:-256 512 1024} --backends native --repeats 5 \
-    ${INFER_ARGS:-} --json "$LOGS/bench_inference.json" --profile "$LOGS/profile_inference.txt"
+# bench_inference.py of the tree in DIR, results in $LOGS/NAME.json, further options after.
+bench_inference_in() {
+  local dir=$1 name=$2; shift 2
+  (cd "$dir" && PYTHONPATH=$dir python benchmarks/bench_inference.py --device cuda --d-fused ${INFER_WIDTHS:-256 512 1024} \
+     --backends native --repeats 5 ${INFER_ARGS:-} --json "$LOGS/$name.json" "$@")
 }
+step_bench-infer() { bench_inference_in "$PWD" bench_inference --profile "$LOGS/profile_inference.txt"; }
 # The same benchmark on a copy of the tree with the files under .carry/baseline/ (repository paths)
 # in place of the working tree's: an A/B of a Python change in one call, on one machine.
 step_bench-infer-baseline() {
   local base=/tmp/msecnet_baseline
   rm -rf "$base" && mkdir -p "$base" && cp -r msecnet benchmarks "$base"/ && cp -r .carry/baseline/. "$base"/
-  (cd "$base" && PYTHONPATH=$base python benchmarks/bench_inference.py --device cuda --d-fused ${INFER_WIDTHS:-256 512 1024} \
-     --backends native --repeats 5 ${INFER_ARGS:-} --json "$LOGS/bench_inference_baseline.json")
+  bench_inference_in "$base" bench_inference_baseline
 }
 # Ten million points end to end (a generated torus): time per stage and bounded memory.
 step_infer-10m() {

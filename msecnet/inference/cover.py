@@ -49,8 +49,8 @@ def potential_increments(dist2, inner):
     return (w * POTENTIAL_ONE).round().long()
 
 
-def _check_candidates(first_candidates, max_candidates):
-    for name, value in (("first_candidates", first_candidates), ("max_candidates", max_candidates)):
+def _check_positive(**values):
+    for name, value in values.items():
         if not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be a positive integer, got {value!r}")
 
@@ -58,8 +58,7 @@ def _check_candidates(first_candidates, max_candidates):
 def _check(points, patch_size):
     if not isinstance(points, torch.Tensor) or points.dim() != 2 or points.shape[1] != 3:
         raise ValueError(f"points must be a tensor of shape (n, 3), got {getattr(points, 'shape', type(points))}")
-    if not isinstance(patch_size, int) or patch_size < 1:
-        raise ValueError(f"patch_size must be a positive integer, got {patch_size!r}")
+    _check_positive(patch_size=patch_size)
     if points.shape[0] < patch_size:
         raise ValueError(f"the cloud has {points.shape[0]} points but a patch needs {patch_size}")
 
@@ -86,7 +85,7 @@ def patch_cover(points, patch_size=PATCH_SIZE, seed=0, first_candidates=128, max
     first pass's, and the cap of later ones, which take twice what the pass before accepted) trade
     passes against the size of each pass's kNN and table; any values give the same cover."""
     _check(points, patch_size)
-    _check_candidates(first_candidates, max_candidates)
+    _check_positive(first_candidates=first_candidates, max_candidates=max_candidates)
     n, inner = points.shape[0], inner_size(patch_size)
     device = points.device
     potential = initial_potential(n, seed, device)

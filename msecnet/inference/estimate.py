@@ -72,10 +72,7 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
     model = model.to(device)
     stage = _StageTimer(timings, device)
 
-    # A global shift in float64 keeps float32 precise for far-from-origin scans (e.g. UTM
-    # coordinates); patches are translation invariant, so the result is unchanged.
-    xyz = tensor.to(device=device, dtype=torch.float64)
-    xyz = (xyz - (xyz.amin(0) + xyz.amax(0)) / 2).float()
+    xyz = centred(tensor, device)
 
     was_training = model.training
     model.eval()
@@ -110,6 +107,14 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
         from ..surface.orient import orient_normals
         normals = orient_normals(tensor, normals, viewpoint=viewpoint)
     return restore(normals)
+
+
+def centred(points, device):
+    """float32 points on `device`, shifted so their bounding box is centred on the origin. The shift
+    is done in float64 so float32 stays precise for far-from-origin scans (e.g. UTM coordinates);
+    patches are translation invariant, so normals do not change."""
+    xyz = torch.as_tensor(points).to(device=device, dtype=torch.float64)
+    return (xyz - (xyz.amin(0) + xyz.amax(0)) / 2).float()
 
 
 def _as_tensor(points):
