@@ -287,12 +287,9 @@ at::Tensor edge_relu_mean_cuda(const at::Tensor& u, const at::Tensor& idx) {
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, u.scalar_type(), "edge_relu_mean_cuda", [&] {
     const scalar_t* U = u.const_data_ptr<scalar_t>();
     scalar_t* O = out.mutable_data_ptr<scalar_t>();
-    with_pack_width<scalar_t>(packs_fit<scalar_t>(C, {U, O}), [&](auto width) {
-      constexpr int VEC = decltype(width)::value;
-      const RowTiles t = row_tiles(n, C / VEC);
-      edge_relu_mean_kernel<scalar_t, VEC><<<t.grid, t.block, 0, c10::cuda::getCurrentCUDAStream()>>>(
-          U, idx.const_data_ptr<int64_t>(), O, n, k, C / VEC);
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    launch_rows<scalar_t>(n, C, {U, O}, [&](auto vec, dim3 grid, dim3 block, cudaStream_t stream) {
+      edge_relu_mean_kernel<scalar_t, vec><<<grid, block, 0, stream>>>(
+          U, idx.const_data_ptr<int64_t>(), O, n, k, C / vec);
     });
   });
   return out;
@@ -311,13 +308,10 @@ at::Tensor edge_relu_mean_backward_cuda(const at::Tensor& grad_out, const at::Te
     const scalar_t* U = u.const_data_ptr<scalar_t>();
     const scalar_t* G = grad_out.const_data_ptr<scalar_t>();
     scalar_t* GU = grad_u.mutable_data_ptr<scalar_t>();
-    with_pack_width<scalar_t>(packs_fit<scalar_t>(C, {U, G, GU}), [&](auto width) {
-      constexpr int VEC = decltype(width)::value;
-      const RowTiles t = row_tiles(n, C / VEC);
-      edge_relu_mean_backward_kernel<scalar_t, VEC><<<t.grid, t.block, 0, c10::cuda::getCurrentCUDAStream()>>>(
+    launch_rows<scalar_t>(n, C, {U, G, GU}, [&](auto vec, dim3 grid, dim3 block, cudaStream_t stream) {
+      edge_relu_mean_backward_kernel<scalar_t, vec><<<grid, block, 0, stream>>>(
           G, U, idx.const_data_ptr<int64_t>(), counts.const_data_ptr<int64_t>(), inv.order.const_data_ptr<int64_t>(),
-          inv.row_ptr.const_data_ptr<int64_t>(), GU, n, k, C / VEC);
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
+          inv.row_ptr.const_data_ptr<int64_t>(), GU, n, k, C / vec);
     });
   });
   return grad_u;
@@ -335,12 +329,9 @@ std::tuple<at::Tensor, at::Tensor> gather_max_cuda(const at::Tensor& x, const at
     const scalar_t* X = x.const_data_ptr<scalar_t>();
     scalar_t* V = values.mutable_data_ptr<scalar_t>();
     int64_t* A = argmax.mutable_data_ptr<int64_t>();
-    with_pack_width<scalar_t>(packs_fit<scalar_t>(C, {X, V, A}), [&](auto width) {
-      constexpr int VEC = decltype(width)::value;
-      const RowTiles t = row_tiles(m, C / VEC);
-      gather_max_kernel<scalar_t, VEC><<<t.grid, t.block, 0, c10::cuda::getCurrentCUDAStream()>>>(
-          X, idx.const_data_ptr<int64_t>(), V, A, m, k, n, C / VEC);
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    launch_rows<scalar_t>(m, C, {X, V, A}, [&](auto vec, dim3 grid, dim3 block, cudaStream_t stream) {
+      gather_max_kernel<scalar_t, vec><<<grid, block, 0, stream>>>(
+          X, idx.const_data_ptr<int64_t>(), V, A, m, k, n, C / vec);
     });
   });
   return {values, argmax};
@@ -357,13 +348,10 @@ at::Tensor gather_max_backward_cuda(const at::Tensor& grad_out, const at::Tensor
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, grad_out.scalar_type(), "gather_max_backward_cuda", [&] {
     const scalar_t* G = grad_out.const_data_ptr<scalar_t>();
     scalar_t* GX = grad_x.mutable_data_ptr<scalar_t>();
-    with_pack_width<scalar_t>(packs_fit<scalar_t>(C, {G, GX}), [&](auto width) {
-      constexpr int VEC = decltype(width)::value;
-      const RowTiles t = row_tiles(num_rows, C / VEC);
-      gather_max_backward_kernel<scalar_t, VEC><<<t.grid, t.block, 0, c10::cuda::getCurrentCUDAStream()>>>(
+    launch_rows<scalar_t>(num_rows, C, {G, GX}, [&](auto vec, dim3 grid, dim3 block, cudaStream_t stream) {
+      gather_max_backward_kernel<scalar_t, vec><<<grid, block, 0, stream>>>(
           G, argmax.const_data_ptr<int64_t>(), inv.order.const_data_ptr<int64_t>(), inv.row_ptr.const_data_ptr<int64_t>(),
-          GX, num_rows, k, C / VEC);
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
+          GX, num_rows, k, C / vec);
     });
   });
   return grad_x;
@@ -382,12 +370,9 @@ at::Tensor gather_offset_linear_cuda(const at::Tensor& g, const at::Tensor& idx,
     const scalar_t* Gf = g.const_data_ptr<scalar_t>();
     const scalar_t* W = wt.const_data_ptr<scalar_t>();
     scalar_t* O = out.mutable_data_ptr<scalar_t>();
-    with_pack_width<scalar_t>(packs_fit<scalar_t>(C, {Gf, W, O}), [&](auto width) {
-      constexpr int VEC = decltype(width)::value;
-      const RowTiles t = row_tiles(slots, C / VEC);
-      gather_offset_linear_kernel<scalar_t, VEC><<<t.grid, t.block, 0, c10::cuda::getCurrentCUDAStream()>>>(
-          Gf, idx.const_data_ptr<int64_t>(), offset.const_data_ptr<scalar_t>(), W, O, slots, n, C / VEC);
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    launch_rows<scalar_t>(slots, C, {Gf, W, O}, [&](auto vec, dim3 grid, dim3 block, cudaStream_t stream) {
+      gather_offset_linear_kernel<scalar_t, vec><<<grid, block, 0, stream>>>(
+          Gf, idx.const_data_ptr<int64_t>(), offset.const_data_ptr<scalar_t>(), W, O, slots, n, C / vec);
     });
   });
   return out;

@@ -82,6 +82,18 @@ inline RowTiles row_tiles(int64_t rows, int64_t packs) {
        row += static_cast<int64_t>(gridDim.x) * blockDim.y)                                                \
     for (int64_t pack = threadIdx.x; pack < (packs); pack += blockDim.x)
 
+// The launch of a row kernel over rows x C channels: picks the pack width for ptrs, tiles rows x C / VEC
+// packs and checks the launch that launch(vec, grid, block, stream) makes; vec is
+// std::integral_constant<int, VEC>, so it serves as the kernel's VEC template argument.
+template <typename T, typename F>
+inline void launch_rows(int64_t rows, int64_t C, std::initializer_list<const void*> ptrs, F&& launch) {
+  with_pack_width<T>(packs_fit<T>(C, ptrs), [&](auto vec) {
+    const RowTiles t = row_tiles(rows, C / vec);
+    launch(vec, t.grid, t.block, c10::cuda::getCurrentCUDAStream().stream());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  });
+}
+
 // One warp per item (slot), grid-stride.
 inline unsigned warp_blocks(int64_t items) {
   return static_cast<unsigned>(std::clamp<int64_t>((items + kThreads / 32 - 1) / (kThreads / 32), 1, kMaxBlocks));
@@ -130,13 +142,9 @@ inline void inverse_gather_sum(const at::Tensor& src, const at::Tensor& scale, c
     const scalar_t* S = src.const_data_ptr<scalar_t>();
     const scalar_t* W = scale.defined() ? scale.const_data_ptr<scalar_t>() : nullptr;
     scalar_t* O = out.mutable_data_ptr<scalar_t>();
-    with_pack_width<scalar_t>(packs_fit<scalar_t>(C, {S, O}), [&](auto width) {
-      constexpr int VEC = decltype(width)::value;
-      const RowTiles t = row_tiles(rows, C / VEC);
-      inverse_gather_sum_kernel<scalar_t, VEC><<<t.grid, t.block, 0, c10::cuda::getCurrentCUDAStream()>>>(
-          S, W, inv.order.const_data_ptr<int64_t>(), inv.row_ptr.const_data_ptr<int64_t>(), O, rows, C / VEC,
-          src_div);
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    launch_rows<scalar_t>(rows, C, {S, O}, [&](auto vec, dim3 grid, dim3 block, cudaStream_t stream) {
+      inverse_gather_sum_kernel<scalar_t, vec><<<grid, block, 0, stream>>>(
+          S, W, inv.order.const_data_ptr<int64_t>(), inv.row_ptr.const_data_ptr<int64_t>(), O, rows, C / vec, src_div);
     });
   });
 }

@@ -67,12 +67,9 @@ at::Tensor interpolate_cuda(const at::Tensor& feat, const at::Tensor& idx, const
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, feat.scalar_type(), "interpolate_cuda", [&] {
     const scalar_t* F = feat.const_data_ptr<scalar_t>();
     scalar_t* O = out.mutable_data_ptr<scalar_t>();
-    with_pack_width<scalar_t>(packs_fit<scalar_t>(C, {F, O}), [&](auto width) {
-      constexpr int VEC = decltype(width)::value;
-      const RowTiles t = row_tiles(m, C / VEC);
-      interpolate_kernel<scalar_t, VEC><<<t.grid, t.block, 0, c10::cuda::getCurrentCUDAStream()>>>(
-          F, idx.const_data_ptr<int64_t>(), weight.const_data_ptr<scalar_t>(), O, m, k, n, C / VEC);
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    launch_rows<scalar_t>(m, C, {F, O}, [&](auto vec, dim3 grid, dim3 block, cudaStream_t stream) {
+      interpolate_kernel<scalar_t, vec><<<grid, block, 0, stream>>>(
+          F, idx.const_data_ptr<int64_t>(), weight.const_data_ptr<scalar_t>(), O, m, k, n, C / vec);
     });
   });
   return out;
