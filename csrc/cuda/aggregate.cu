@@ -288,7 +288,7 @@ at::Tensor edge_relu_mean_cuda(const at::Tensor& u, const at::Tensor& idx) {
     const scalar_t* U = u.const_data_ptr<scalar_t>();
     scalar_t* O = out.mutable_data_ptr<scalar_t>();
     launch_rows<scalar_t>(n, C, {U, O}, [&](auto vec, dim3 grid, dim3 block, cudaStream_t stream) {
-      edge_relu_mean_kernel<scalar_t, vec><<<grid, block, 0, stream>>>(
+      edge_relu_mean_kernel<scalar_t, decltype(vec)::value><<<grid, block, 0, stream>>>(
           U, idx.const_data_ptr<int64_t>(), O, n, k, C / vec);
     });
   });
@@ -309,7 +309,7 @@ at::Tensor edge_relu_mean_backward_cuda(const at::Tensor& grad_out, const at::Te
     const scalar_t* G = grad_out.const_data_ptr<scalar_t>();
     scalar_t* GU = grad_u.mutable_data_ptr<scalar_t>();
     launch_rows<scalar_t>(n, C, {U, G, GU}, [&](auto vec, dim3 grid, dim3 block, cudaStream_t stream) {
-      edge_relu_mean_backward_kernel<scalar_t, vec><<<grid, block, 0, stream>>>(
+      edge_relu_mean_backward_kernel<scalar_t, decltype(vec)::value><<<grid, block, 0, stream>>>(
           G, U, idx.const_data_ptr<int64_t>(), counts.const_data_ptr<int64_t>(), inv.order.const_data_ptr<int64_t>(),
           inv.row_ptr.const_data_ptr<int64_t>(), GU, n, k, C / vec);
     });
@@ -330,7 +330,7 @@ std::tuple<at::Tensor, at::Tensor> gather_max_cuda(const at::Tensor& x, const at
     scalar_t* V = values.mutable_data_ptr<scalar_t>();
     int64_t* A = argmax.mutable_data_ptr<int64_t>();
     launch_rows<scalar_t>(m, C, {X, V, A}, [&](auto vec, dim3 grid, dim3 block, cudaStream_t stream) {
-      gather_max_kernel<scalar_t, vec><<<grid, block, 0, stream>>>(
+      gather_max_kernel<scalar_t, decltype(vec)::value><<<grid, block, 0, stream>>>(
           X, idx.const_data_ptr<int64_t>(), V, A, m, k, n, C / vec);
     });
   });
@@ -349,7 +349,7 @@ at::Tensor gather_max_backward_cuda(const at::Tensor& grad_out, const at::Tensor
     const scalar_t* G = grad_out.const_data_ptr<scalar_t>();
     scalar_t* GX = grad_x.mutable_data_ptr<scalar_t>();
     launch_rows<scalar_t>(num_rows, C, {G, GX}, [&](auto vec, dim3 grid, dim3 block, cudaStream_t stream) {
-      gather_max_backward_kernel<scalar_t, vec><<<grid, block, 0, stream>>>(
+      gather_max_backward_kernel<scalar_t, decltype(vec)::value><<<grid, block, 0, stream>>>(
           G, argmax.const_data_ptr<int64_t>(), inv.order.const_data_ptr<int64_t>(), inv.row_ptr.const_data_ptr<int64_t>(),
           GX, num_rows, k, C / vec);
     });
@@ -371,7 +371,7 @@ at::Tensor gather_offset_linear_cuda(const at::Tensor& g, const at::Tensor& idx,
     const scalar_t* W = wt.const_data_ptr<scalar_t>();
     scalar_t* O = out.mutable_data_ptr<scalar_t>();
     launch_rows<scalar_t>(slots, C, {Gf, W, O}, [&](auto vec, dim3 grid, dim3 block, cudaStream_t stream) {
-      gather_offset_linear_kernel<scalar_t, vec><<<grid, block, 0, stream>>>(
+      gather_offset_linear_kernel<scalar_t, decltype(vec)::value><<<grid, block, 0, stream>>>(
           Gf, idx.const_data_ptr<int64_t>(), offset.const_data_ptr<scalar_t>(), W, O, slots, n, C / vec);
     });
   });

@@ -84,7 +84,7 @@ inline RowTiles row_tiles(int64_t rows, int64_t packs) {
 
 // The launch of a row kernel over rows x C channels: picks the pack width for ptrs, tiles rows x C / VEC
 // packs and checks the launch that launch(vec, grid, block, stream) makes; vec is
-// std::integral_constant<int, VEC>, so it serves as the kernel's VEC template argument.
+// std::integral_constant<int, VEC> (decltype(vec)::value is the kernel's VEC template argument).
 template <typename T, typename F>
 inline void launch_rows(int64_t rows, int64_t C, std::initializer_list<const void*> ptrs, F&& launch) {
   with_pack_width<T>(packs_fit<T>(C, ptrs), [&](auto vec) {
@@ -143,7 +143,7 @@ inline void inverse_gather_sum(const at::Tensor& src, const at::Tensor& scale, c
     const scalar_t* W = scale.defined() ? scale.const_data_ptr<scalar_t>() : nullptr;
     scalar_t* O = out.mutable_data_ptr<scalar_t>();
     launch_rows<scalar_t>(rows, C, {S, O}, [&](auto vec, dim3 grid, dim3 block, cudaStream_t stream) {
-      inverse_gather_sum_kernel<scalar_t, vec><<<grid, block, 0, stream>>>(
+      inverse_gather_sum_kernel<scalar_t, decltype(vec)::value><<<grid, block, 0, stream>>>(
           S, W, inv.order.const_data_ptr<int64_t>(), inv.row_ptr.const_data_ptr<int64_t>(), O, rows, C / vec, src_div);
     });
   });

@@ -68,7 +68,7 @@ at::Tensor interpolate_cuda(const at::Tensor& feat, const at::Tensor& idx, const
     const scalar_t* F = feat.const_data_ptr<scalar_t>();
     scalar_t* O = out.mutable_data_ptr<scalar_t>();
     launch_rows<scalar_t>(m, C, {F, O}, [&](auto vec, dim3 grid, dim3 block, cudaStream_t stream) {
-      interpolate_kernel<scalar_t, vec><<<grid, block, 0, stream>>>(
+      interpolate_kernel<scalar_t, decltype(vec)::value><<<grid, block, 0, stream>>>(
           F, idx.const_data_ptr<int64_t>(), weight.const_data_ptr<scalar_t>(), O, m, k, n, C / vec);
     });
   });
