@@ -205,9 +205,11 @@ def test_cuda_graph_replays_equal_the_eager_forward(model, cloud, precision):
     eager = estimate_normals(cloud, cuda_graphs=False, **run)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # a failed capture warns and falls back: make it fail here
-        recorded = estimate_normals(cloud, **run)  # eager first batch, then capture and replays
-        assert len(graphs._cache) == 1
-        replayed = estimate_normals(cloud, **run)  # every batch from the cached graph
+        recorded = estimate_normals(cloud, **run)  # eager first batches, then captures and replays
+        sizes = sorted(key[2] for key in graphs._cache)  # the full batch, maybe a last-batch graph
+        assert sizes[-1] == 16 and len(sizes) <= 2 and set(sizes) <= {4, 8, 12, 16}, sizes
+        replayed = estimate_normals(cloud, **run)  # every batch from the cached graphs
+        assert sorted(key[2] for key in graphs._cache) == sizes
     np.testing.assert_array_equal(replayed, estimate_normals(cloud, **run))  # deterministic
     for other in (eager, recorded):
         err = np.degrees(np.arccos(np.clip(np.abs((other * replayed).sum(1)), 0, 1)))
@@ -223,6 +225,51 @@ def test_cover_candidate_counts_must_be_positive():
     for bad in (dict(first_candidates=0), dict(max_candidates=-3), dict(max_candidates=2.5)):
         with pytest.raises(ValueError, match="must be a positive integer"):
             patch_cover(points, patch_size=20, **bad)
+
+
+def test_a_short_last_batch_replays_a_smaller_graph(model):
+    from msecnet.inference.estimate import _BatchForward
+    forward = _BatchForward(model, "fp32", torch.device("cpu"), 128, PATCH, None, False, 4)
+    assert [forward.graph_size(n) for n in (1, 16, 32, 33, 100, 127, 128)] == [32, 32, 32, 64, 128, 128, 128]
+    assert _BatchForward(model, "fp32", torch.device("cpu"), 3, PATCH, None, False, 4).graph_size(2) == 2
+    # a compiled network keeps one size: a new one would compile again
+    assert _BatchForward(model, "fp32", torch.device("cpu"), 128, PATCH, None, True, 4).graph_size(16) == 128
+
+
+def test_graph_sizes_are_recorded_once_and_replayed(model, monkeypatch):
+    # The recording logic without a GPU: "graphs" that run the eager forward on the padded batch.
+    from msecnet.inference import estimate, graphs
+    recorded = {}
+
+    class FakeGraph:
+        def __init__(self, forward, size):
+            self.forward, self.size, self.replays = forward, size, 0
+
+        def __call__(self, xyz):
+            self.replays += 1
+            return self.forward(graphs.pad(xyz, self.size))[:xyz.shape[0]]
+
+    monkeypatch.setattr(graphs, "cached", lambda model, size, *config: recorded.get(size))
+    monkeypatch.setattr(graphs, "capture", lambda model, forward, size, *config:
+                        recorded.setdefault(size, FakeGraph(forward, size)))
+    batches = [torch.randn(n, PATCH, 3) for n in (8, 8, 3)]
+    for call in range(2):
+        forward = estimate._BatchForward(model, "fp32", torch.device("cpu"), 8, PATCH, None, False, len(batches))
+        forward.usable = forward.record = True  # as on CUDA with our kernels
+        with torch.inference_mode():
+            outputs = [forward(xyz) for xyz in batches]
+            for xyz, out in zip(batches, outputs):
+                torch.testing.assert_close(out, forward.eager(xyz))
+    assert sorted(recorded) == [4, 8]  # the last batch of 3 has a graph of half a batch
+    assert recorded[8].replays == 3 and recorded[4].replays == 1  # 1st call: warm-up, capture, replay
+
+
+def test_padding_a_batch_repeats_its_first_patch():
+    from msecnet.inference import graphs
+    xyz = torch.randn(3, 5, 3)
+    padded = graphs.pad(xyz, 8)
+    assert padded.shape == (8, 5, 3) and torch.equal(padded[:3], xyz)
+    assert torch.equal(padded[3:], xyz[:1].expand(5, -1, -1)) and graphs.pad(xyz, 3) is xyz
 
 
 def test_compiled_network_gives_the_eager_normals(model, cloud, device):

@@ -188,26 +188,46 @@ def _forward(model, xyz, precision, device):
 
 class _BatchForward:
     """The network on one batch of patches: eagerly (compiled or not), or replayed from a CUDA graph.
-    With `cuda_graphs` None, a graph is recorded on CUDA (with our kernels: the pure-PyTorch
+    With `cuda_graphs` None, graphs are recorded on CUDA (with our kernels: the pure-PyTorch
     references read offsets back to the host, which a capture forbids) for runs of at least 3
-    batches, right after the first full batch has run eagerly as the warm-up (and the compilation);
-    a recorded graph is reused."""
+    batches: each graph size is first run eagerly as the warm-up (and the compilation), then
+    captured; recorded graphs are reused by later calls."""
 
     def __init__(self, model, precision, device, batch_size, patch_size, cuda_graphs, compile, num_batches):
         self.model, self.precision, self.device, self.batch_size = model, precision, device, batch_size
+        self.compile = compile
         self.net = torch.compile(model, dynamic=False) if compile else model
-        self.config = (batch_size, patch_size, precision, device, compile)  # what a recorded graph is keyed on
-        usable = cuda_graphs is not False and device.type == "cuda" and _backend.native()
-        self.graph = graphs.cached(model, *self.config) if usable else None
-        self.record = usable and self.graph is None and (cuda_graphs or num_batches >= 3)
+        self.config = (patch_size, precision, device, compile)  # with the size, what a graph is keyed on
+        self.usable = cuda_graphs is not False and device.type == "cuda" and _backend.native()
+        self.record = self.usable and (cuda_graphs or num_batches >= 3)
+        self.graphs = {}  # graph size -> the recorded graph, for this call
+
+    def graph_size(self, n):
+        """Full batches replay the batch-size graph. A shorter last batch replays the smallest one
+        whose size is a multiple of a quarter batch and holds it, rather than a whole padded batch
+        (a 100 000-point cloud has 400 patches: 3 x 128 + 16). A compiled network keeps one size:
+        every new size would compile again."""
+        if self.compile:
+            return self.batch_size
+        quarter = max(1, self.batch_size // 4)
+        return min(self.batch_size, -(-n // quarter) * quarter)
 
     def __call__(self, xyz):
-        if self.graph is not None:
-            return self.graph(xyz)
-        raw = self.eager(xyz)
-        if self.record and xyz.shape[0] == self.batch_size:
-            self.graph = graphs.capture(self.model, self.eager, *self.config)
+        if not self.usable:
+            return self.eager(xyz)
+        size = self.graph_size(xyz.shape[0])
+        graph = self.graphs.get(size) or graphs.cached(self.model, size, *self.config)
+        if graph is not None:
+            self.graphs[size] = graph
+            return graph(xyz)
+        if not self.record:
+            return self.eager(xyz)
+        raw = self.eager(graphs.pad(xyz, size))[:xyz.shape[0]]  # the warm-up, at the graph's size
+        graph = graphs.capture(self.model, self.eager, size, *self.config)
+        if graph is None:  # the capture failed (and warned): no further attempts in this call
             self.record = False
+        else:
+            self.graphs[size] = graph
         return raw
 
     def eager(self, xyz):

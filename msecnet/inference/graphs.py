@@ -4,8 +4,8 @@ A forward pass over a batch of patches launches about a thousand small kernels; 
 CPU spends more time launching them than the GPU spends running them at d_fused = 256. Recording
 the pass once as a CUDA graph and replaying it for every later batch removes that cost. It computes
 the same function: in eval mode every patch is computed on its own (BatchNorm uses its running
-statistics), so padding the last, shorter batch with copies of a real patch leaves the real outputs
-alone. The results equal the eager ones up to rounding, not bit for bit (cuBLAS may pick other
+statistics), so padding a shorter last batch with copies of a real patch leaves the real outputs
+alone; that batch replays a smaller graph (a multiple of a quarter batch) rather than a full one. The results equal the eager ones up to rounding, not bit for bit (cuBLAS may pick other
 kernels inside a capture and for the padded batch), and replays are deterministic. It needs ops
 that never wait for the device, which is why the model's neighbourhoods use `knn_batched`. The
 graph reads the parameters where they live, so weights changed in place are seen; a model moved
@@ -17,7 +17,9 @@ from collections import OrderedDict
 
 import torch
 
-_CACHE_SIZE = 2  # captures kept (each holds one batch's activations in its private memory pool)
+# Captures kept: a full-batch and a last-batch graph for two models. Each holds its batch's
+# activations in its own memory pool; a quarter-batch graph holds about a quarter.
+_CACHE_SIZE = 4
 _cache = OrderedDict()
 
 
@@ -33,12 +35,17 @@ class GraphedForward:
             self.output = forward(self.input)
 
     def __call__(self, xyz):
-        n = xyz.shape[0]
-        self.input[:n].copy_(xyz)
-        if n < self.input.shape[0]:  # pad with a real patch: the padded rows' outputs are dropped
-            self.input[n:].copy_(xyz[:1].expand(self.input.shape[0] - n, -1, -1))
+        self.input.copy_(pad(xyz, self.input.shape[0]))
         self.graph.replay()
-        return self.output[:n]
+        return self.output[:xyz.shape[0]]
+
+
+def pad(xyz, size):
+    """The batch xyz (P <= size, ...) padded to `size` patches with copies of its first, as a graph of
+    that size runs it: in eval mode the padded rows' outputs are dropped and change nothing else."""
+    if xyz.shape[0] == size:
+        return xyz
+    return torch.cat([xyz, xyz[:1].expand(size - xyz.shape[0], *xyz.shape[1:])])
 
 
 def _key(model, batch_size, patch_size, precision, device, compiled):
