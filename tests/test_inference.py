@@ -205,13 +205,13 @@ def test_cuda_graph_replays_equal_the_eager_forward(model, cloud, precision):
     eager = estimate_normals(cloud, cuda_graphs=False, **run)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # a failed capture warns and falls back: make it fail here
-        recorded = estimate_normals(cloud, **run)  # eager first batches, then captures and replays
-        sizes = sorted(key[2] for key in graphs._cache)  # the full batch, maybe a last-batch graph
-        assert sizes[-1] == 16 and len(sizes) <= 2 and set(sizes) <= {4, 8, 12, 16}, sizes
+        recorded = estimate_normals(cloud, **run)  # eager first batch, then capture and replays
+        assert [key[2] for key in graphs._cache] == [16]  # the last batch (2 of 130 patches) padded to it
+        again = estimate_normals(cloud, **run)  # the last batch's size again: a graph of a quarter batch
+        assert sorted(key[2] for key in graphs._cache) == [4, 16]
         replayed = estimate_normals(cloud, **run)  # every batch from the cached graphs
-        assert sorted(key[2] for key in graphs._cache) == sizes
     np.testing.assert_array_equal(replayed, estimate_normals(cloud, **run))  # deterministic
-    for other in (eager, recorded):
+    for other in (eager, recorded, again):
         err = np.degrees(np.arccos(np.clip(np.abs((other * replayed).sum(1)), 0, 1)))
         # not bit for bit: cuBLAS may choose other kernels inside a capture and for the padded last
         # batch; the merge's sign alignment magnifies that rounding on this random-weight model
@@ -252,16 +252,25 @@ def test_graph_sizes_are_recorded_once_and_replayed(model, monkeypatch):
     monkeypatch.setattr(graphs, "cached", lambda model, size, *config: recorded.get(size))
     monkeypatch.setattr(graphs, "capture", lambda model, forward, size, *config:
                         recorded.setdefault(size, FakeGraph(forward, size)))
+    graphs.clear_cache()  # no earlier requests
     batches = [torch.randn(n, PATCH, 3) for n in (8, 8, 3)]
-    for call in range(2):
+
+    def call(batches, record=True):
         forward = estimate._BatchForward(model, "fp32", torch.device("cpu"), 8, PATCH, None, False, len(batches))
-        forward.usable = forward.record = True  # as on CUDA with our kernels
+        forward.usable, forward.record = True, record  # as on CUDA with our kernels
         with torch.inference_mode():
-            outputs = [forward(xyz) for xyz in batches]
-            for xyz, out in zip(batches, outputs):
-                torch.testing.assert_close(out, forward.eager(xyz))
-    assert sorted(recorded) == [4, 8]  # the last batch of 3 has a graph of half a batch
-    assert recorded[8].replays == 3 and recorded[4].replays == 1  # 1st call: warm-up, capture, replay
+            for xyz in batches:
+                torch.testing.assert_close(forward(xyz), forward.eager(xyz))
+
+    call(batches)  # the full graph: warm-up, capture, then replays, the last batch padded to it
+    assert sorted(recorded) == [8] and recorded[8].replays == 2
+    call(batches)  # the last batch's size again: it gets a graph of half a batch
+    assert sorted(recorded) == [4, 8] and recorded[8].replays == 4 and recorded[4].replays == 0
+    call(batches)
+    assert recorded[8].replays == 6 and recorded[4].replays == 1
+    call([torch.randn(2, PATCH, 3)], record=False)  # a short run records nothing: the full graph, padded
+    assert sorted(recorded) == [4, 8] and recorded[8].replays == 7
+    graphs.clear_cache()
 
 
 def test_padding_a_batch_repeats_its_first_patch():

@@ -191,7 +191,9 @@ class _BatchForward:
     With `cuda_graphs` None, graphs are recorded on CUDA (with our kernels: the pure-PyTorch
     references read offsets back to the host, which a capture forbids) for runs of at least 3
     batches: each graph size is first run eagerly as the warm-up (and the compilation), then
-    captured; recorded graphs are reused by later calls."""
+    captured; recorded graphs are reused by later calls. A shorter last batch gets a graph of its
+    own size only from the second time that size is asked for (a one-off cloud would pay a capture
+    it never replays); until then it replays the full-batch graph, padded."""
 
     def __init__(self, model, precision, device, batch_size, patch_size, cuda_graphs, compile, num_batches):
         self.model, self.precision, self.device, self.batch_size = model, precision, device, batch_size
@@ -212,13 +214,22 @@ class _BatchForward:
         quarter = max(1, self.batch_size // 4)
         return min(self.batch_size, -(-n // quarter) * quarter)
 
+    def _graph(self, size):
+        graph = self.graphs.get(size) or graphs.cached(self.model, size, *self.config)
+        if graph is not None:
+            self.graphs[size] = graph
+        return graph
+
     def __call__(self, xyz):
         if not self.usable:
             return self.eager(xyz)
         size = self.graph_size(xyz.shape[0])
-        graph = self.graphs.get(size) or graphs.cached(self.model, size, *self.config)
+        graph = self._graph(size)
+        if graph is None and size < self.batch_size and not (
+                self.record and graphs.asked_before(self.model, size, *self.config)):
+            size = self.batch_size
+            graph = self._graph(size)
         if graph is not None:
-            self.graphs[size] = graph
             return graph(xyz)
         if not self.record:
             return self.eager(xyz)

@@ -5,7 +5,8 @@ CPU spends more time launching them than the GPU spends running them at d_fused 
 the pass once as a CUDA graph and replaying it for every later batch removes that cost. It computes
 the same function: in eval mode every patch is computed on its own (BatchNorm uses its running
 statistics), so padding a shorter last batch with copies of a real patch leaves the real outputs
-alone; that batch replays a smaller graph (a multiple of a quarter batch) rather than a full one. The results equal the eager ones up to rounding, not bit for bit (cuBLAS may pick other
+alone; a last batch size seen again replays a smaller graph (a multiple of a quarter batch)
+rather than a full one. The results equal the eager ones up to rounding, not bit for bit (cuBLAS may pick other
 kernels inside a capture and for the padded batch), and replays are deterministic. It needs ops
 that never wait for the device, which is why the model's neighbourhoods use `knn_batched`. The
 graph reads the parameters where they live, so weights changed in place are seen; a model moved
@@ -21,6 +22,8 @@ import torch
 # activations in its own memory pool; a quarter-batch graph holds about a quarter.
 _CACHE_SIZE = 4
 _cache = OrderedDict()
+_ASKED_SIZE = 64
+_asked = OrderedDict()  # configurations asked for, for `asked_before`
 
 
 class GraphedForward:
@@ -77,6 +80,19 @@ def capture(model, forward, batch_size, patch_size, precision, device, compiled)
     return entry
 
 
+def asked_before(model, batch_size, patch_size, precision, device, compiled):
+    """Whether a graph of this configuration was asked for before (by an earlier call of this);
+    notes the request. Remembers the last _ASKED_SIZE configurations."""
+    key = _key(model, batch_size, patch_size, precision, device, compiled)
+    seen = key in _asked
+    _asked[key] = True
+    _asked.move_to_end(key)
+    while len(_asked) > _ASKED_SIZE:
+        _asked.popitem(last=False)
+    return seen
+
+
 def clear_cache():
-    """Drop every recorded graph and the GPU memory it holds."""
+    """Drop every recorded graph and the GPU memory it holds, and forget earlier requests."""
     _cache.clear()
+    _asked.clear()
