@@ -99,13 +99,15 @@ def patch_cover(points, patch_size=PATCH_SIZE, seed=0, first_candidates=128, max
         cand = order[:m]
         idx, dist2 = neighbourhoods(points, cand, patch_size)
         increments = potential_increments(dist2, inner)
-        # increments[s, j]: what choosing candidate s adds to candidate j (a point is once per patch)
+        # increments[s, j]: what choosing candidate s adds to candidate j (a point is once per patch).
+        # Points that are not candidates land in a spare column m, cut off after: a boolean mask
+        # would cost a host sync.
         slot[cand] = torch.arange(m, device=device)
         hit = slot[idx[:, :inner]]
-        mine = hit >= 0
-        among = torch.zeros(m, m, dtype=torch.int64, device=device)
-        among[torch.arange(m, device=device)[:, None].expand(-1, inner)[mine], hit[mine]] = increments[mine]
         slot[cand] = -1
+        among = torch.zeros(m, m + 1, dtype=torch.int64, device=device)
+        among.scatter_(1, torch.where(hit >= 0, hit, m), increments)
+        among = among[:, :m]
         if m < n:  # the first non-candidate bounds what the replay can be sure of
             bound = torch.stack([potential[order[m]], order[m]])
         else:

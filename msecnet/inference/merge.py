@@ -31,9 +31,9 @@ class NormalMerger:
         by_point = torch.sort(rows, stable=True)  # groups a point's entries, keeping patch order
         sorted_rows = by_point.values
         pos = torch.arange(rows.numel(), device=rows.device)
-        starts = torch.ones_like(sorted_rows, dtype=torch.bool)
-        starts[1:] = sorted_rows[1:] != sorted_rows[:-1]
-        wave = pos - torch.cummax(torch.where(starts, pos, 0), 0).values  # rank of the entry within its point
+        # rank of the entry within its point: its position minus where the point's run begins (a
+        # binary search; the CUDA cummax with indices was 0.8 ms for 280 000 entries)
+        wave = pos - torch.searchsorted(sorted_rows, sorted_rows)
         by_wave = torch.sort(wave, stable=True)
         entries = by_point.indices[by_wave.indices]
         sizes = torch.bincount(by_wave.values).tolist()  # one sync per batch
