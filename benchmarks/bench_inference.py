@@ -15,6 +15,7 @@ evaluation points of the analytic test shapes of the PCPNet-like suite (generate
 points each; not PCPNet), with --weights (default: the best shipped model, else a seeded random one).
 """
 import argparse
+import inspect
 import json
 import os
 import statistics
@@ -109,19 +110,22 @@ def time_config(points, model, device, precision, batch_size, warmup, repeats, c
 
 
 def time_cover(points, device, settings, repeats):
-    """Median seconds of `patch_cover` alone per FIRST:MAX candidate setting; every setting must give
-    the default's centres."""
+    """Median seconds of `patch_cover` alone per FIRST:MAX candidate setting, the default's first (the
+    comparison in the same run); every setting must give the default's centres."""
     xyz = centred(points, device)  # the cloud as estimate_normals covers it
     expected = patch_cover(xyz)
+    defaults = inspect.signature(patch_cover).parameters
+    default = f"{defaults['first_candidates'].default}:{defaults['max_candidates'].default}"
     rows = []
-    for setting in settings:
+    for setting in dict.fromkeys([default, *settings]):
         first, cap = (int(v) for v in setting.split(":"))
 
         def cover():
             return patch_cover(xyz, first_candidates=first, max_candidates=cap)
         if not torch.equal(cover(), expected):
             raise AssertionError(f"the cover with candidates {setting} differs from the default's")
-        rows.append({"first_candidates": first, "max_candidates": cap, "centres": expected.numel(),
+        rows.append({"first_candidates": first, "max_candidates": cap, "default": setting == default,
+                     "centres": expected.numel(),
                      "cover_s": time_call(cover, device, repeats=repeats, warmup=1)})
         print(f"  cover, candidates {setting}: {rows[-1]['cover_s'] * 1e3:.1f} ms", file=sys.stderr)
     return rows
@@ -187,8 +191,8 @@ def main(argv=None):
     parser.add_argument("--json", default=os.path.join(ROOT, "benchmarks", "results", "bench_inference.json"))
     parser.add_argument("--profile", metavar="FILE", help="write a kernel-by-kernel profile of the first native run")
     parser.add_argument("--cover-candidates", nargs="+", metavar="FIRST:MAX", default=[],
-                        help="also time the patch cover alone with these candidate counts (patch_cover's "
-                             "default is 128:512)")
+                        help="also time the patch cover alone with these candidate counts, and with "
+                             "patch_cover's defaults")
     args = parser.parse_args(argv)
 
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -265,7 +269,7 @@ def print_table(results):
               f"| {ratio} |")
     for row in results.get("cover", []):
         print(f"cover alone, candidates {row['first_candidates']}:{row['max_candidates']}: "
-              f"{row['cover_s'] * 1e3:.1f} ms ({row['centres']} centres)")
+              f"{row['cover_s'] * 1e3:.1f} ms ({row['centres']} centres){' (default)' if row['default'] else ''}")
     if "accuracy" in results:
         acc = results["accuracy"]
         print(f"\naccuracy cost, angle RMSE vs fp32 (deg), {acc['data']}, model {acc['model']}:")
