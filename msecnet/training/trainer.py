@@ -340,7 +340,6 @@ class Trainer:
                   f"{' (best)' if improved else ''}, {self._elapsed() / 60:.1f} min", file=sys.stderr, flush=True)
         if improved:
             self.save("best")
-        self.save("last")
 
     def run(self):
         cfg = self.config
@@ -372,10 +371,11 @@ class Trainer:
                 bar.update(1)
                 saved_now = False
                 if self.sampler.position == 0:
+                    # validation (and a best checkpoint); "last" is saved on the clock below, not every
+                    # epoch: at 0.2 s a save, every epoch would add 30 s to a 30-minute run
                     paused = time.perf_counter()
                     self._end_epoch()
-                    last_ckpt, saved_now = time.perf_counter(), True
-                    window_start += last_ckpt - paused  # patches/s counts training steps only
+                    window_start += time.perf_counter() - paused  # patches/s counts training steps only
                 if self.step % cfg.log_every == 0 or self.step == target:
                     mean = float(self._all_mean(running / window_steps))
                     seconds = time.perf_counter() - window_start
