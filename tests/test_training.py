@@ -2,6 +2,7 @@
 DDP on two gloo processes. Tiny clouds, 64-point patches and d_fused = 32 keep every run to seconds."""
 import json
 import os
+import shutil
 import socket
 
 import numpy as np
@@ -159,6 +160,10 @@ def test_resume_reproduces_an_uninterrupted_run(data_dir, tmp_path):
         Trainer(_config(data_dir, split))
     with pytest.raises(ValueError, match="d_fused"):
         Trainer(_config(data_dir, split, d_fused=48), resume=True)
+    # killed before its first last checkpoint: a log (and a best checkpoint) but nothing to resume
+    shutil.rmtree(split / "checkpoints" / "last")
+    with pytest.raises(FileExistsError, match="no checkpoint to resume"):
+        Trainer(_config(data_dir, split))
 
 
 def test_checkpoint_shards_detect_corruption(tmp_path):

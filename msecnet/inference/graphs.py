@@ -18,8 +18,10 @@ from collections import OrderedDict
 
 import torch
 
-# Captures kept: a full-batch and a last-batch graph for two models. Each holds its batch's
-# activations in its own memory pool; a quarter-batch graph holds about a quarter.
+# Captures kept, least recently used dropped first: e.g. a full-batch and a last-batch graph for two
+# models, or one model's full-batch graph and three last-batch sizes (a suite of clouds of different
+# sizes). Each holds its batch's activations in its own memory pool; a quarter-batch graph about a
+# quarter of a full one's.
 _CACHE_SIZE = 4
 _cache = OrderedDict()
 _ASKED_SIZE = 64

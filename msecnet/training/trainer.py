@@ -131,6 +131,12 @@ class Trainer:
                                   "choose a new --out")
         if resume and not ckpt.checkpoint_exists(last):
             raise FileNotFoundError(f"nothing to resume: {last} holds no checkpoint")
+        # a run stopped before its first last checkpoint (saved on the clock) leaves a log and maybe a
+        # best checkpoint: a fresh start would append to the one and overwrite the other
+        if not resume and (os.path.exists(os.path.join(cfg.out, "log.jsonl"))
+                           or ckpt.checkpoint_exists(os.path.join(self.ckpt_dir, "best"))):
+            raise FileExistsError(f"{cfg.out} holds a training log but no checkpoint to resume from (the run "
+                                  "stopped before its first one); delete the folder or choose a new --out")
         state = ckpt.load_checkpoint(last) if resume else None
         if state is not None:
             self._check_protocol(state["train_config"])
@@ -316,7 +322,7 @@ class Trainer:
         return self.val.summarise(sums.cpu())
 
     def _end_epoch(self):
-        """Called once the sampler has entered a new epoch: schedule, validation, best and last."""
+        """Called once the sampler has entered a new epoch: schedule, validation, best checkpoint."""
         epoch = self.sampler.epoch
         self.scheduler.step()
         sums = self.epoch_loss.clone()
@@ -393,7 +399,7 @@ class Trainer:
                     if stop:
                         reason = "time_limit"
                         break
-                    if due and not saved_now:
+                    if due:
                         self.save("last")
                         last_ckpt, saved_now = time.perf_counter(), True
                         window_start = last_ckpt
