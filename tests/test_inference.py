@@ -236,6 +236,15 @@ def test_a_short_last_batch_replays_a_smaller_graph(model):
     assert _BatchForward(model, "fp32", torch.device("cpu"), 128, PATCH, None, True, 4).graph_size(16) == 128
 
 
+def test_a_compiled_network_gets_full_batches_only(model):
+    from msecnet.inference.estimate import _BatchForward
+    forward = _BatchForward(model, "fp32", torch.device("cpu"), 8, PATCH, None, True, 2)
+    sizes = []
+    forward.net = lambda xyz: sizes.append(xyz.shape[0]) or xyz[:, 0] * 2  # stands in for the compiled model
+    xyz = torch.rand(3, PATCH, 3)
+    assert torch.equal(forward(xyz), xyz[:, 0] * 2) and sizes == [8]  # padded, then cut back
+
+
 def test_graph_sizes_are_recorded_once_and_replayed(model, monkeypatch):
     # The recording logic without a GPU: "graphs" that run the eager forward on the padded batch.
     from msecnet.inference import estimate, graphs

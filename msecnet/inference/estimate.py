@@ -242,6 +242,8 @@ class _BatchForward:
         return raw
 
     def eager(self, xyz):
+        if self.compile and xyz.shape[0] < self.batch_size:  # a new size would compile the network again
+            return _forward(self.net, graphs.pad(xyz, self.batch_size), self.precision, self.device)[:xyz.shape[0]]
         return _forward(self.net, xyz, self.precision, self.device)
 
 
