@@ -26,8 +26,11 @@ from msecnet.training.checkpoint import git_commit  # noqa: E402
 B, N = 128, 700
 
 
+HOST_OPS = ("cover_replay",)  # steps of the GPU pipeline that run on the host: their CPU kernel
+
+
 def registered(op, device):
-    key = "CUDA" if torch.device(device).type == "cuda" else "CPU"
+    key = "CUDA" if torch.device(device).type == "cuda" and op not in HOST_OPS else "CPU"
     try:
         return torch._C._dispatch_has_kernel_for_dispatch_key("msecnet::" + op, key)
     except RuntimeError:
@@ -231,6 +234,22 @@ def cloud_rows(b, device, quick):
           (cloud_np, cloud_np[:400], 700) if device.type == "cpu" else (cloud[None], q[None], 700))
 
 
+def cover_rows(b):
+    """The patch cover's host step (`msecnet.inference.cover.replay`, CPU tensors on any device):
+    one pass over 512 candidates with no bound, so every step runs (512 picks)."""
+    from msecnet.inference.cover import POTENTIAL_ONE, TIE_BREAK_RANGE, replay
+    gen = torch.Generator().manual_seed(2)
+    m = 512
+    potential = (torch.rand(m, generator=gen, dtype=torch.float64) * TIE_BREAK_RANGE * POTENTIAL_ONE).long()
+    rows = torch.randperm(100_000, generator=gen)[:m]
+    # each candidate's patch holds a few others, as neighbouring candidates' patches do
+    among = (torch.rand(m, m, generator=gen) < 0.05) * torch.randint(0, POTENTIAL_ONE, (m, m), generator=gen)
+    among.diagonal().fill_(POTENTIAL_ONE)
+    no_bound = torch.tensor([-1, -1])
+    b.row(f"cover replay {m} candidates, {m} steps (host)", "cover_replay",
+          lambda: replay(potential, rows, no_bound, among), lambda: replay(potential, rows, no_bound, among))
+
+
 def wrap_per_patch(peers):
     """Lets the CPU kNN peers take a _PerPatch batch (a loop of one tree per patch)."""
     for tasks in peers.values():
@@ -277,6 +296,7 @@ def main(argv=None):
     print(HEADER)
     model_rows(bench, device)
     cloud_rows(bench, device, args.quick)
+    cover_rows(bench)
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"machine": info, "rows": bench.rows}, f, indent=1)

@@ -42,6 +42,12 @@ TORCH_LIBRARY(msecnet, m) {
   // (g = W_f x computed once per point; weight = W_o, (C, 3)). Returns (m, k, C).
   m.def("gather_offset_linear(Tensor g, Tensor idx, Tensor offset, Tensor weight) -> Tensor");
 
+  // ---- the host step of the full-cloud patch cover (csrc/cpu/cover.cpp) ----
+  // Picks candidate slots in the reference cover's order: the smallest (potential, row) each step,
+  // adding among[pick] (m, m) to the potentials, while it beats bound = (potential, row) of the first
+  // non-candidate ((-1, -1): no bound, at most m picks). int64 CPU tensors; returns the slots.
+  m.def("cover_replay(Tensor potential, Tensor rows, Tensor bound, Tensor among) -> Tensor");
+
   // ---- backward passes (deterministic: no floating-point atomics) ----
   m.def("interpolate_backward(Tensor grad_out, Tensor feat, Tensor idx, Tensor weight) -> (Tensor, Tensor)");
   m.def("edge_relu_mean_backward(Tensor grad_out, Tensor u, Tensor idx) -> Tensor");

@@ -75,6 +75,25 @@ def test_batched_cover_equals_sequential_definition(shape, seed, device):
                                        max_candidates=cap), expected)
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_cover_replay_kernel_equals_its_reference(seed):
+    from msecnet.inference.cover import replay_reference
+    gen = torch.Generator().manual_seed(seed)
+    for m in (0, 1, 2, 37, 300):
+        potential = torch.randint(0, 6, (m,), generator=gen)  # few values: many ties on potential
+        rows = torch.randperm(10 * m + 1, generator=gen)[:m]
+        among = torch.randint(0, 4, (m, m), generator=gen) * torch.randint(0, 2, (m, m), generator=gen)
+        among.diagonal().fill_(5)  # a centre's own increment (the reference gives it exactly 1)
+        for bound in (torch.tensor([-1, -1]), torch.tensor([4, int(rows.max()) // 2 if m else 0])):
+            expected = replay_reference(potential, rows, bound, among)
+            picks = ops._lib.ops().cover_replay(potential, rows, bound, among)
+            assert picks.dtype == torch.int64 and torch.equal(picks, expected), (m, bound)
+    with pytest.raises(RuntimeError, match="int64"):
+        ops._lib.ops().cover_replay(potential.int(), rows, bound, among)
+    with pytest.raises(RuntimeError, match="among must be"):
+        ops._lib.ops().cover_replay(potential, rows, bound, among[:-1])
+
+
 def test_cover_with_more_duplicates_than_a_patch():
     points = torch.cat([torch.zeros(60, 3), torch.rand(300, 3)])  # 60 copies > patch of 40
     centers = patch_cover(points, patch_size=40, seed=3)

@@ -16,12 +16,14 @@ non-candidate has a larger key than b, and keys only grow, so as long as the sma
 (after the increments of the centres picked so far) is below b's key, that candidate is the
 reference's next argmin. The pass therefore replays the reference's steps on the m candidates alone:
 one batched kNN gives every candidate's patch, an m x m table holds what each candidate adds to the
-others, and the replay (a few hundred integer steps on the host) picks centres until the next one
+others, and the replay (a few hundred integer steps on the host, `replay`) picks centres until the next one
 would not beat b. It stops early where the reference stops, at the first centre after which every
 point is covered. Two host syncs per pass (the kNN adds none); about 5-10 passes for 100 000 points.
 """
 import torch
 
+from ..ops import _backend
+from ..ops._lib import ops
 from ..patches import PATCH_SIZE, neighbourhoods
 
 POTENTIAL_ONE = 1 << 32          # fixed-point scale of the potential
@@ -114,8 +116,7 @@ def patch_cover(points, patch_size=PATCH_SIZE, seed=0, first_candidates=128, max
             bound = torch.full((2,), -1, dtype=torch.int64, device=device)
         packed = torch.cat([among.reshape(-1), potential[cand], cand, bound]).cpu()  # the pass's first sync
         table, cand_potential, cand_rows, bound = packed.split([m * m, m, m, 2])
-        picks = _simulate(cand_potential, cand_rows, bound, table.view(m, m))
-        picks = torch.tensor(picks, dtype=torch.int64, device=device)
+        picks = replay(cand_potential, cand_rows, bound, table.view(m, m)).to(device)
         # the reference stops as soon as every point is covered: cut the picks there
         rank = torch.arange(picks.numel(), device=device)
         first_cover = torch.full((n,), torch.iinfo(torch.int64).max, dtype=torch.int64, device=device)
@@ -131,11 +132,20 @@ def patch_cover(points, patch_size=PATCH_SIZE, seed=0, first_candidates=128, max
         candidates = min(max(2 * picks.numel(), 32), max_candidates)
 
 
-def _simulate(potential, rows, bound, among):
-    """Run the reference's steps on the candidates alone (CPU, int64): each step picks the candidate
-    with the smallest (potential, row) and adds its increments to the others; a pick is certain only
-    while it beats `bound` = (potential, row) of the first point that is not a candidate (every
-    non-candidate has a larger key, and keys only grow). Returns the picked candidate slots in order."""
+def replay(potential, rows, bound, among):
+    """Run the reference's steps on the candidates alone (int64 CPU tensors): each step picks the
+    candidate with the smallest (potential, row) and adds its increments `among[pick]` to the others;
+    a pick is certain only while it beats `bound` = (potential, row) of the first point that is not a
+    candidate (every non-candidate has a larger key, and keys only grow; (-1, -1): no bound). Returns
+    the picked candidate slots in order, int64. The compiled op (csrc/cpu/cover.cpp) or, on the
+    reference backend, `replay_reference`."""
+    if not _backend.native():
+        return replay_reference(potential, rows, bound, among)
+    return ops().cover_replay(potential, rows, bound, among)
+
+
+def replay_reference(potential, rows, bound, among):
+    """`replay` in numpy, one step at a time."""
     potential, rows, among = potential.numpy().copy(), rows.numpy(), among.numpy()
     bound_potential, bound_row = (int(v) for v in bound)
     picks = []
@@ -147,4 +157,4 @@ def _simulate(potential, rows, bound, among):
             break
         picks.append(j)
         potential += among[j]
-    return picks
+    return torch.tensor(picks, dtype=torch.int64)
