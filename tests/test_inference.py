@@ -88,6 +88,7 @@ def test_cover_replay_kernel_equals_its_reference(seed):
             expected = replay_reference(potential, rows, bound, among)
             picks = ops._lib.ops().cover_replay(potential, rows, bound, among)
             assert picks.dtype == torch.int64 and torch.equal(picks, expected), (m, bound)
+    torch.library.opcheck(torch.ops.msecnet.cover_replay.default, (potential, rows, bound, among))
     with pytest.raises(RuntimeError, match="int64"):
         ops._lib.ops().cover_replay(potential.int(), rows, bound, among)
     with pytest.raises(RuntimeError, match="among must be"):

@@ -23,7 +23,7 @@ point is covered. Two host syncs per pass (the kNN adds none); about 5-10 passes
 import torch
 
 from ..ops import _backend
-from ..ops._lib import ops
+from ..ops._lib import ops, register_fake
 from ..patches import PATCH_SIZE, neighbourhoods
 
 POTENTIAL_ONE = 1 << 32          # fixed-point scale of the potential
@@ -142,6 +142,12 @@ def replay(potential, rows, bound, among):
     if not _backend.native():
         return replay_reference(potential, rows, bound, among)
     return ops().cover_replay(potential, rows, bound, among)
+
+
+@register_fake("cover_replay")
+def _replay_fake(potential, rows, bound, among):
+    picks = torch.library.get_ctx().new_dynamic_size()  # how many: data-dependent (at most m)
+    return potential.new_empty(picks)
 
 
 def replay_reference(potential, rows, bound, among):
