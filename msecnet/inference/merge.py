@@ -37,11 +37,11 @@ class NormalMerger:
         by_wave = torch.sort(wave, stable=True)
         entries = by_point.indices[by_wave.indices]
         sizes = torch.bincount(by_wave.values).tolist()  # one sync per batch
+        wave_rows, wave_vectors = rows[entries], vectors[entries]  # gathered once; each wave is a slice
         begin = 0
         for size in sizes:
-            e = entries[begin:begin + size]
+            r, n = wave_rows[begin:begin + size], wave_vectors[begin:begin + size]
             begin += size
-            r, n = rows[e], vectors[e]
             current = self.pred[r]
             sign = torch.where((current * n).sum(1, keepdim=True) < 0, -1.0, 1.0)
             self.pred[r] = self.decay * current + self.gain * sign * n
