@@ -215,7 +215,9 @@ class _BatchForward:
         return min(self.batch_size, -(-n // quarter) * quarter)
 
     def _graph(self, size):
-        graph = self.graphs.get(size) or graphs.cached(self.model, size, *self.config)
+        graph = self.graphs.get(size)
+        if graph is None:
+            graph = graphs.cached(self.model, size, *self.config)
         if graph is not None:
             self.graphs[size] = graph
         return graph

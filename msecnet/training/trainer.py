@@ -124,6 +124,7 @@ class Trainer:
         check_backend(cfg.backend, self.device)
         self.autocast = precision_context(cfg.precision, self.device)
         self.run_dir = cfg.out
+        self.log_path = os.path.join(cfg.out, "log.jsonl")
         self.ckpt_dir = os.path.join(cfg.out, "checkpoints")
         last = os.path.join(self.ckpt_dir, "last")
         if ckpt.checkpoint_exists(last) and not resume:
@@ -133,7 +134,7 @@ class Trainer:
             raise FileNotFoundError(f"nothing to resume: {last} holds no checkpoint")
         # a run stopped before its first last checkpoint (saved on the clock) leaves a log and maybe a
         # best checkpoint: a fresh start would append to the one and overwrite the other
-        if not resume and (os.path.exists(os.path.join(cfg.out, "log.jsonl"))
+        if not resume and (os.path.exists(self.log_path)
                            or ckpt.checkpoint_exists(os.path.join(self.ckpt_dir, "best"))):
             raise FileExistsError(f"{cfg.out} holds a training log but no checkpoint to resume from (the run "
                                   "stopped before its first one); delete the folder or choose a new --out")
@@ -286,7 +287,7 @@ class Trainer:
         if not self.is_main:
             return
         record = dict(record, time=round(time.time(), 3))
-        with open(os.path.join(self.run_dir, "log.jsonl"), "a") as f:
+        with open(self.log_path, "a") as f:
             f.write(json.dumps(record) + "\n")
 
     def _elapsed(self):
