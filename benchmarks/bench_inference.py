@@ -109,9 +109,10 @@ def time_config(points, model, device, precision, batch_size, warmup, repeats, c
     return statistics.median(totals), {s: statistics.median(v) for s, v in stages.items()}, normals
 
 
-def time_cover(points, device, settings, repeats):
-    """Median seconds of `patch_cover` alone per FIRST:MAX candidate setting, the default's first (the
-    comparison in the same run); every setting must give the default's centres."""
+def time_cover(points, device, settings, repeats, end_to_end):
+    """Median seconds of `patch_cover` alone and of `end_to_end(cover_candidates)` (a whole
+    estimate_normals call) per FIRST:MAX candidate setting, the default's first (the comparison in
+    the same run); every setting must give the default's centres."""
     xyz = centred(points, device)  # the cloud as estimate_normals covers it
     expected = patch_cover(xyz)
     defaults = inspect.signature(patch_cover).parameters
@@ -126,8 +127,10 @@ def time_cover(points, device, settings, repeats):
             raise AssertionError(f"the cover with candidates {setting} differs from the default's")
         rows.append({"first_candidates": first, "max_candidates": cap, "default": setting == default,
                      "centres": expected.numel(),
-                     "cover_s": time_call(cover, device, repeats=repeats, warmup=1)})
-        print(f"  cover, candidates {setting}: {rows[-1]['cover_s'] * 1e3:.1f} ms", file=sys.stderr)
+                     "cover_s": time_call(cover, device, repeats=repeats, warmup=1),
+                     "end_to_end_s": time_call(lambda: end_to_end((first, cap)), device, repeats=repeats, warmup=1)})
+        print(f"  cover, candidates {setting}: {rows[-1]['cover_s'] * 1e3:.1f} ms alone, "
+              f"{rows[-1]['end_to_end_s'] * 1e3:.1f} ms end to end", file=sys.stderr)
     return rows
 
 
@@ -191,8 +194,8 @@ def main(argv=None):
     parser.add_argument("--json", default=os.path.join(ROOT, "benchmarks", "results", "bench_inference.json"))
     parser.add_argument("--profile", metavar="FILE", help="write a kernel-by-kernel profile of the first native run")
     parser.add_argument("--cover-candidates", nargs="+", metavar="FIRST:MAX", default=[],
-                        help="also time the patch cover alone with these candidate counts, and with "
-                             "patch_cover's defaults")
+                        help="also time the patch cover alone and end to end (last --d-fused, first precision) "
+                             "with these candidate counts, and with patch_cover's defaults")
     args = parser.parse_args(argv)
 
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -237,8 +240,11 @@ def main(argv=None):
                 if device.type == "cuda":  # reserved: a graph's activations live in its private pool
                     results["runs"][-1]["peak_gpu_gb"] = round(torch.cuda.max_memory_reserved(device) / 2**30, 2)
                 print(f"  d_fused={d} {precision} {label}: {total * 1e3:.1f} ms", file=sys.stderr)
-    if args.cover_candidates:
-        results["cover"] = time_cover(points, device, args.cover_candidates, args.repeats)
+    if args.cover_candidates:  # end to end with the last width and the first precision timed above
+        results["cover"] = time_cover(points, device, args.cover_candidates, args.repeats, lambda counts: estimate_normals(
+            points, model=model, device=device, precision=precisions[0], progress=False, batch_size=args.batch_size,
+            cover_candidates=counts))
+        results["cover_end_to_end_config"] = {"d_fused": args.d_fused[-1], "precision": precisions[0]}
     if not args.no_accuracy and len(precisions) > 1:
         model, label = load_accuracy_model(args.weights, args.accuracy_d_fused, device)
         with ops.use_backend(backends[0]):
@@ -268,8 +274,9 @@ def print_table(results):
         print(f"| {r['d_fused']} | {r['precision']} | {r['backend']} | {r['end_to_end_s'] * 1e3:.1f} | {stages} "
               f"| {ratio} |")
     for row in results.get("cover", []):
-        print(f"cover alone, candidates {row['first_candidates']}:{row['max_candidates']}: "
-              f"{row['cover_s'] * 1e3:.1f} ms ({row['centres']} centres){' (default)' if row['default'] else ''}")
+        print(f"cover candidates {row['first_candidates']}:{row['max_candidates']}: alone {row['cover_s'] * 1e3:.1f} ms "
+              f"({row['centres']} centres), end to end {row['end_to_end_s'] * 1e3:.1f} ms"
+              f"{' (default)' if row['default'] else ''}")
     if "accuracy" in results:
         acc = results["accuracy"]
         print(f"\naccuracy cost, angle RMSE vs fp32 (deg), {acc['data']}, model {acc['model']}:")

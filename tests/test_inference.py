@@ -2,7 +2,6 @@
 sequential definition, and estimate_normals / `msecnet predict` behave (types, determinism, errors,
 files). Small clouds and patches keep it fast on the CPU; the pipeline does not depend on the sizes."""
 import copy
-import functools
 import math
 
 import numpy as np
@@ -208,14 +207,12 @@ def test_estimate_normals_equals_its_definition(model, cloud):
     assert torch.equal(normals, torch.nn.functional.normalize(expected, dim=1))  # the caller's float32, renormalised
 
 
-def test_cover_passes_do_not_change_the_normals(model, cloud, monkeypatch):
+def test_cover_passes_do_not_change_the_normals(model, cloud):
     """Batches take patches across the cover's passes: passes of other sizes give the same normals."""
     run = dict(model=model, device="cpu", patch_size=PATCH, batch_size=8, seed=2)
     default = estimate_normals(cloud, **run)
-    for first, cap in ((1, 3), (5, 13), (4096, 4096)):  # passes smaller, not a multiple of, larger than a batch
-        monkeypatch.setattr(estimate, "cover_passes", functools.partial(
-            cover_passes, first_candidates=first, max_candidates=cap))
-        np.testing.assert_array_equal(estimate_normals(cloud, **run), default)
+    for counts in ((1, 3), (5, 13), (4096, 4096)):  # passes smaller, not a multiple of, larger than a batch
+        np.testing.assert_array_equal(estimate_normals(cloud, cover_candidates=counts, **run), default)
 
 
 def test_cover_passes_report_their_progress():
@@ -369,6 +366,10 @@ def test_bad_input_gets_clear_errors(model, cloud):
         estimate_normals(cloud, model=model, device="cpu", precision="bf16", patch_size=PATCH)
     with pytest.raises(ValueError, match="unknown merge"):
         estimate_normals(cloud, model=model, merge="median")
+    with pytest.raises(ValueError, match="cover_candidates must be a pair"):
+        estimate_normals(cloud, model=model, patch_size=PATCH, cover_candidates=(64,))
+    with pytest.raises(ValueError, match="max_candidates must be a positive integer"):
+        estimate_normals(cloud, model=model, patch_size=PATCH, cover_candidates=(64, 0))
 
 
 # ------------------------------------------------------------------------------ msecnet predict

@@ -24,7 +24,7 @@ _BATCHES_AHEAD = 4  # batches the host may queue ahead of the GPU: ~3 MB of patc
 
 def estimate_normals(points, model=None, device=None, precision="fp32", batch_size=128, merge="ema",
                      seed=0, progress=None, oriented=False, viewpoint=None, patch_size=PATCH_SIZE,
-                     cuda_graphs=None, compile=False, timings=None):
+                     cuda_graphs=None, compile=False, cover_candidates=None, timings=None):
     """Unit normals (n, 3) of a point cloud, in the caller's type: a numpy array in gives a numpy
     array (float64 stays float64, else float32), a torch tensor gives a tensor of its dtype on its
     device.
@@ -50,6 +50,8 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
     compile: run the network through torch.compile (inductor fuses the elementwise work around its
         matrix products); the first call for a model and batch size compiles for about a minute, so
         it pays off over many clouds or large ones. Equal to the eager results up to rounding.
+    cover_candidates: (first, max) candidate counts of the cover's passes (`patch_cover`); None = its
+        defaults. Any counts give the same cover and normals; they trade passes against pass sizes.
     timings: optional dict that receives seconds per stage ("cover", "patches", "forward",
         "merge"), with device synchronisation between stages (for benchmarks; slightly slower).
     """
@@ -61,6 +63,8 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
         raise ValueError(f"unknown merge {merge!r}; choose one of {sorted(MERGES)}")
     if not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+    if cover_candidates is not None and len(tuple(cover_candidates)) != 2:
+        raise ValueError(f"cover_candidates must be a pair (first, max) of positive integers, got {cover_candidates!r}")
     device = _resolve_device(device, model, tensor)
     if PRECISIONS[precision] is not None and device.type != "cuda":
         raise ValueError(f"precision {precision!r} needs a CUDA device; on the CPU use fp32")
@@ -80,8 +84,8 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
     try:
         with torch.inference_mode(), _tf32(False), progress_bar(  # patches, rotations and merge in strict fp32
                 total=xyz.shape[0], desc="msecnet", unit="pt", disable=hide) as bar:
-            normals = _cover_and_merge(xyz, forward, NormalMerger(xyz.shape[0], device, merge), patch_size,
-                                       seed, stage, bar)
+            passes = cover_passes(xyz, patch_size, seed, *(cover_candidates or ()))
+            normals = _cover_and_merge(xyz, passes, forward, NormalMerger(xyz.shape[0], device, merge), stage, bar)
     finally:
         model.train(was_training)
     if oriented:
@@ -90,14 +94,14 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
     return restore(normals)
 
 
-def _cover_and_merge(xyz, forward, merger, patch_size, seed, stage, bar):
+def _cover_and_merge(xyz, passes, forward, merger, stage, bar):
     """The cover's passes feed a queue of patches in cover order; each full batch (and at the end the
     rest) goes through the network and into the merge, so the network runs while later passes are
     still choosing their centres. Returns the merged unit normals."""
     streams = _Streams(xyz.device)
     queue, queued, shown = [], 0, 0  # Patches waiting for a batch; patches so far; points covered shown
     batch_size = forward.batch_size
-    for step in _timed(cover_passes(xyz, patch_size=patch_size, seed=seed), streams, stage):
+    for step in _timed(passes, streams, stage):
         with streams.cover(), stage("patches"):
             queue.append(patches_of(xyz, step.idx, step.dist2))
         queued += len(step.centers)
