@@ -90,6 +90,22 @@ inline void check_neighbourhoods(const at::Tensor& u, const at::Tensor& idx) {
   check_index_range(idx, u.size(0));
 }
 
+// edge_relu_mean's per-channel counts of larger neighbours, kept for its backward (so the backward
+// need not gather the forward's neighbours again): uint8, zeroed, (0, C) when not asked for.
+inline at::Tensor larger_counts(const at::Tensor& u, const at::Tensor& idx, bool count_larger) {
+  MSECNET_CHECK(!count_larger || idx.size(1) <= 255, "edge_relu_mean counts larger neighbours in uint8 for its "
+                "backward, so count_larger needs k <= 255, got k = ", idx.size(1));
+  return at::zeros({count_larger ? u.size(0) : 0, u.size(1)}, u.options().dtype(at::kByte));
+}
+
+inline void check_larger(const at::Tensor& larger, const at::Tensor& u) {
+  MSECNET_CHECK(larger.scalar_type() == at::kByte && larger.sizes() == u.sizes() && larger.device() == u.device() &&
+                    larger.is_contiguous(),
+                "larger must be the uint8 counts that edge_relu_mean(u, idx, count_larger=True) returned (shape ",
+                u.sizes(), "), got ", larger.scalar_type(), " ", larger.sizes(),
+                "; differentiate through msecnet.ops.edge_relu_mean, which keeps them");
+}
+
 inline void check_gather_max_backward(const at::Tensor& grad_out, const at::Tensor& argmax, const at::Tensor& idx,
                                       int64_t num_rows) {
   check_features(grad_out, "grad_out");

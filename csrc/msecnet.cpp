@@ -35,7 +35,9 @@ TORCH_LIBRARY(msecnet, m) {
   // out[i] = sum_j weight[i, j] * feat[idx[i, j]]  (idx -1 contributes nothing)
   m.def("interpolate(Tensor feat, Tensor idx, Tensor weight) -> Tensor");
   // Adaptive Laplacian: out[i] = mean over valid j of relu(u[idx[i, j]] - u[i]); rows of idx = rows of u.
-  m.def("edge_relu_mean(Tensor u, Tensor idx) -> Tensor");
+  // With count_larger (k <= 255) also larger[i, c] = #valid j with u[idx[i, j], c] > u[i, c], uint8 (n, C),
+  // what the backward needs of the forward's neighbours (else larger is (0, C)).
+  m.def("edge_relu_mean(Tensor u, Tensor idx, bool count_larger=False) -> (Tensor, Tensor)");
   // out[i] = max over valid j of x[idx[i, j]] (0 when none), plus the argmax row (-1 when none).
   m.def("gather_max(Tensor x, Tensor idx) -> (Tensor, Tensor)");
   // Hoisted first layer of a PN-conv: out[i, j] = g[idx[i, j]] + offset[i, j] @ weight.T
@@ -50,7 +52,8 @@ TORCH_LIBRARY(msecnet, m) {
 
   // ---- backward passes (deterministic: no floating-point atomics) ----
   m.def("interpolate_backward(Tensor grad_out, Tensor feat, Tensor idx, Tensor weight) -> (Tensor, Tensor)");
-  m.def("edge_relu_mean_backward(Tensor grad_out, Tensor u, Tensor idx) -> Tensor");
+  // larger as edge_relu_mean(u, idx, count_larger=True) returned it.
+  m.def("edge_relu_mean_backward(Tensor grad_out, Tensor u, Tensor idx, Tensor larger) -> Tensor");
   // argmax and idx as gather_max(x, idx) took and returned them; num_rows = x.size(0).
   m.def("gather_max_backward(Tensor grad_out, Tensor argmax, Tensor idx, int num_rows) -> Tensor");
   m.def("gather_offset_linear_backward(Tensor grad_out, Tensor idx, Tensor offset, Tensor weight, int num_rows) -> (Tensor, Tensor, Tensor)");

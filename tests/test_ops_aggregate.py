@@ -181,8 +181,10 @@ def test_opcheck(device, seed):
     g, gidx, off, w = _gol_inputs(10, 8, 7, 3, torch.float32, device)
     argmax = torch.ops.msecnet.gather_max(x, midx)[1]
     cases = [
-        (torch.ops.msecnet.edge_relu_mean.default, (u.requires_grad_(), idx)),
-        (torch.ops.msecnet.edge_relu_mean_backward.default, (torch.randn_like(u), u.detach(), idx)),
+        (torch.ops.msecnet.edge_relu_mean.default, (u.requires_grad_(), idx, True)),
+        (torch.ops.msecnet.edge_relu_mean.default, (u.detach(), idx, False)),
+        (torch.ops.msecnet.edge_relu_mean_backward.default,
+         (torch.randn_like(u), u.detach(), idx, torch.ops.msecnet.edge_relu_mean(u.detach(), idx, True)[1])),
         (torch.ops.msecnet.gather_max.default, (x.requires_grad_(), midx)),
         (torch.ops.msecnet.gather_max_backward.default, (torch.randn(8, 7, device=device), argmax, midx, 10)),
         (torch.ops.msecnet.gather_offset_linear.default, (g.requires_grad_(), gidx, off.requires_grad_(),
@@ -192,6 +194,26 @@ def test_opcheck(device, seed):
     ]
     for op, args in cases:
         torch.library.opcheck(op, args)
+
+
+def test_edge_relu_mean_counts_the_larger_neighbours_for_its_backward(device, seed):
+    u = torch.randn(50, 7, device=device).round(decimals=1)  # ties: equal values are not larger
+    idx = random_index(50, 50, 6, device)
+    out, larger = torch.ops.msecnet.edge_relu_mean(u, idx, True)
+    nb, valid = mops.aggregate._gather(u, idx)
+    assert larger.dtype == torch.uint8 and torch.equal(larger.long(), ((nb > u.unsqueeze(1)) & valid).sum(1))
+    assert torch.equal(out, torch.ops.msecnet.edge_relu_mean(u, idx)[0])  # counting changes nothing else
+    assert torch.ops.msecnet.edge_relu_mean(u, idx)[1].shape == (0, 7)
+    with pytest.raises(RuntimeError, match="count_larger=False, which keeps nothing"):
+        torch.ops.msecnet.edge_relu_mean(u.requires_grad_(), idx)[0].sum().backward()
+
+
+def test_edge_relu_mean_beyond_255_neighbours_differentiates_through_the_reference(device, seed):
+    u = torch.randn(30, 4, device=device, dtype=torch.float64, requires_grad=True)
+    idx = random_index(30, 30, 300, device)
+    assert torch.autograd.gradcheck(mops.edge_relu_mean, (u, idx))
+    with torch.no_grad():  # without autograd the kernel takes any k
+        torch.testing.assert_close(mops.edge_relu_mean(u, idx), mops.edge_relu_mean_reference(u, idx))
 
 
 def test_torch_compile_fullgraph(device, seed):
@@ -248,5 +270,10 @@ def test_kernel_side_checks():
         torch.ops.msecnet.gather_offset_linear(x, idx, torch.zeros(5, 3, 3, dtype=torch.float64), torch.zeros(4, 3))
     with pytest.raises(RuntimeError, match="argmax holds indices"):
         torch.ops.msecnet.gather_max_backward(x, torch.full((5, 4), 9, dtype=torch.int64), idx, 5)
+    larger = torch.ops.msecnet.edge_relu_mean(x, idx, True)[1]
     with pytest.raises(RuntimeError, match="grad_out must have shape"):
-        torch.ops.msecnet.edge_relu_mean_backward(x[:3], x, idx)
+        torch.ops.msecnet.edge_relu_mean_backward(x[:3], x, idx, larger)
+    with pytest.raises(RuntimeError, match="larger must be the uint8 counts"):
+        torch.ops.msecnet.edge_relu_mean_backward(x, x, idx, larger[:0])
+    with pytest.raises(RuntimeError, match="count_larger needs k <= 255"):
+        torch.ops.msecnet.edge_relu_mean(x, torch.zeros(5, 256, dtype=torch.int64), True)

@@ -24,34 +24,6 @@ inline T relu(T d) {
   return d < T(0) ? T(0) : d;
 }
 
-at::Tensor edge_relu_mean_cpu(const at::Tensor& u, const at::Tensor& idx) {
-  check_neighbourhoods(u, idx);
-  const int64_t n = u.size(0), C = u.size(1), k = idx.size(1);
-  at::Tensor out = at::zeros_like(u);
-  AT_DISPATCH_FLOATING_TYPES(u.scalar_type(), "edge_relu_mean_cpu", [&] {
-    const scalar_t* U = u.const_data_ptr<scalar_t>();
-    const int64_t* I = idx.const_data_ptr<int64_t>();
-    scalar_t* O = out.mutable_data_ptr<scalar_t>();
-    at::parallel_for(0, n, kRowGrain, [&](int64_t begin, int64_t end) {
-      for (int64_t i = begin; i < end; ++i) {
-        const scalar_t* ui = U + i * C;
-        scalar_t* o = O + i * C;
-        int64_t count = 0;
-        for (int64_t j = 0; j < k; ++j) {
-          const int64_t r = I[i * k + j];
-          if (r < 0) continue;
-          ++count;
-          const scalar_t* ur = U + r * C;
-          for (int64_t c = 0; c < C; ++c) o[c] += relu(ur[c] - ui[c]);
-        }
-        const scalar_t denom = static_cast<scalar_t>(std::max<int64_t>(count, 1));
-        for (int64_t c = 0; c < C; ++c) o[c] /= denom;
-      }
-    });
-  });
-  return out;
-}
-
 // value where d > 0, else 0. Both operands are read unconditionally, so the compiler turns the
 // choice into a vector mask (a conditional load would keep the loop scalar).
 template <typename scalar_t>
@@ -59,22 +31,67 @@ inline scalar_t select_positive(scalar_t d, scalar_t value) {
   return d > scalar_t(0) ? value : scalar_t(0);
 }
 
+std::tuple<at::Tensor, at::Tensor> edge_relu_mean_cpu(const at::Tensor& u, const at::Tensor& idx, bool count_larger) {
+  check_neighbourhoods(u, idx);
+  const int64_t n = u.size(0), C = u.size(1), k = idx.size(1);
+  at::Tensor out = at::zeros_like(u);
+  at::Tensor larger = larger_counts(u, idx, count_larger);
+  AT_DISPATCH_FLOATING_TYPES(u.scalar_type(), "edge_relu_mean_cpu", [&] {
+    const scalar_t* U = u.const_data_ptr<scalar_t>();
+    const int64_t* I = idx.const_data_ptr<int64_t>();
+    scalar_t* O = out.mutable_data_ptr<scalar_t>();
+    uint8_t* L = count_larger ? larger.mutable_data_ptr<uint8_t>() : nullptr;
+    at::parallel_for(0, n, kRowGrain, [&](int64_t begin, int64_t end) {
+      // counts of a row in scalar_t, so the counting loop vectorises like the sum, then uint8
+      std::vector<scalar_t> above(L ? C : 0);
+      scalar_t* __restrict a = above.data();
+      for (int64_t i = begin; i < end; ++i) {
+        const scalar_t* __restrict ui = U + i * C;
+        scalar_t* __restrict o = O + i * C;
+        std::fill(above.begin(), above.end(), scalar_t(0));
+        int64_t count = 0;
+        for (int64_t j = 0; j < k; ++j) {
+          const int64_t r = I[i * k + j];
+          if (r < 0) continue;
+          ++count;
+          const scalar_t* __restrict ur = U + r * C;
+          if (L) {
+            for (int64_t c = 0; c < C; ++c) {
+              const scalar_t d = ur[c] - ui[c];
+              o[c] += relu(d);
+              a[c] += select_positive(d, scalar_t(1));
+            }
+          } else {
+            for (int64_t c = 0; c < C; ++c) o[c] += relu(ur[c] - ui[c]);
+          }
+        }
+        const scalar_t denom = static_cast<scalar_t>(std::max<int64_t>(count, 1));
+        for (int64_t c = 0; c < C; ++c) o[c] /= denom;
+        if (L) std::copy(above.begin(), above.end(), L + i * C);
+      }
+    });
+  });
+  return {out, larger};
+}
+
 // d out_i / d u: +g_i on every neighbour j with u_j > u_i, -g_i on i itself for each such j, where
-// g_i = grad_out_i / count_i. Row r gathers its own (outgoing) terms, then the incoming ones through
-// the inverse map, in a fixed order.
-at::Tensor edge_relu_mean_backward_cpu(const at::Tensor& grad_out, const at::Tensor& u, const at::Tensor& idx) {
+// g_i = grad_out_i / count_i. Row r's own (outgoing) terms come from the forward's counts, the
+// incoming ones through the inverse map, in a fixed order.
+at::Tensor edge_relu_mean_backward_cpu(const at::Tensor& grad_out, const at::Tensor& u, const at::Tensor& idx,
+                                       const at::Tensor& larger) {
   check_neighbourhoods(u, idx);
   check_grad(grad_out, u.sizes(), u);
+  check_larger(larger, u);
   const int64_t n = u.size(0), C = u.size(1), k = idx.size(1);
-  at::Tensor grad_u = at::zeros_like(u);
+  at::Tensor grad_u = at::empty_like(u);  // every row is assigned below
   if (n == 0 || C == 0) return grad_u;
   const InverseMap inv = inverse_map(idx, n);
-  // grad_out / count once per row: both terms below read it k times per row.
+  // grad_out / count once per row: the incoming terms below read it k times per row.
   const at::Tensor scaled = grad_out / valid_counts(idx).unsqueeze(1).to(grad_out.scalar_type());
   AT_DISPATCH_FLOATING_TYPES(u.scalar_type(), "edge_relu_mean_backward_cpu", [&] {
     const scalar_t* U = u.const_data_ptr<scalar_t>();
     const scalar_t* G = scaled.const_data_ptr<scalar_t>();
-    const int64_t* I = idx.const_data_ptr<int64_t>();
+    const uint8_t* L = larger.const_data_ptr<uint8_t>();
     const int64_t* order = inv.order.const_data_ptr<int64_t>();
     const int64_t* ptr = inv.row_ptr.const_data_ptr<int64_t>();
     scalar_t* GU = grad_u.mutable_data_ptr<scalar_t>();
@@ -82,14 +99,10 @@ at::Tensor edge_relu_mean_backward_cpu(const at::Tensor& grad_out, const at::Ten
       for (int64_t r = begin; r < end; ++r) {
         const scalar_t* __restrict ur = U + r * C;
         const scalar_t* __restrict gr = G + r * C;
+        const uint8_t* __restrict lr = L + r * C;
         scalar_t* __restrict acc = GU + r * C;
         // d/du_r of relu(u_q - u_r) over r's own neighbours q ...
-        for (int64_t j = 0; j < k; ++j) {
-          const int64_t q = I[r * k + j];
-          if (q < 0) continue;
-          const scalar_t* __restrict uq = U + q * C;
-          for (int64_t c = 0; c < C; ++c) acc[c] -= select_positive(uq[c] - ur[c], gr[c]);
-        }
+        for (int64_t c = 0; c < C; ++c) acc[c] = -gr[c] * static_cast<scalar_t>(lr[c]);
         // ... and of relu(u_r - u_i) for every row i that has r as a neighbour (slot order).
         for (int64_t p = ptr[r]; p < ptr[r + 1]; ++p) {
           const int64_t i = order[p] / k;

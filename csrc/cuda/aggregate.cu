@@ -16,15 +16,17 @@ __device__ __forceinline__ acc_t relu(acc_t d) {
 }
 
 // The adaptive Laplacian: reads u[i] and its neighbours' rows once per pack (neighbours of one patch
-// stay in L2), writes out[i] once; the (n, k, C) differences never exist.
+// stay in L2), writes out[i] once; the (n, k, C) differences never exist. With `larger` (training)
+// it also stores how many neighbours exceed u[i] per channel, which spares the backward a gather.
 template <typename T, int VEC>
 __global__ void __launch_bounds__(kThreads) edge_relu_mean_kernel(
-    const T* __restrict__ u, const int64_t* __restrict__ idx, T* __restrict__ out, int64_t n, int64_t k,
-    int64_t packs) {
+    const T* __restrict__ u, const int64_t* __restrict__ idx, T* __restrict__ out, uint8_t* __restrict__ larger,
+    int64_t n, int64_t k, int64_t packs) {
   using acc_t = at::opmath_type<T>;
   MSECNET_FOR_ROW_PACKS(i, pack, n, packs) {
     const Pack<T, VEC> ui = load_pack<T, VEC>(u + i * packs * VEC, pack);
     acc_t acc[VEC] = {};
+    Pack<uint8_t, VEC> above = {};
     int64_t count = 0;
     bool bad = false;
     for (int64_t j = 0; j < k; ++j) {
@@ -33,22 +35,27 @@ __global__ void __launch_bounds__(kThreads) edge_relu_mean_kernel(
       ++count;
       const Pack<T, VEC> ur = load_pack<T, VEC>(u + r * packs * VEC, pack);
 #pragma unroll
-      for (int e = 0; e < VEC; ++e) acc[e] += relu(static_cast<acc_t>(ur.v[e]) - static_cast<acc_t>(ui.v[e]));
+      for (int e = 0; e < VEC; ++e) {
+        const acc_t d = static_cast<acc_t>(ur.v[e]) - static_cast<acc_t>(ui.v[e]);
+        acc[e] += relu(d);
+        above.v[e] += d > acc_t(0);
+      }
     }
     const acc_t denom = static_cast<acc_t>(count > 0 ? count : 1);
     Pack<T, VEC> o;
 #pragma unroll
     for (int e = 0; e < VEC; ++e) o.v[e] = static_cast<T>(acc[e] / denom);
     store_pack<T, VEC>(out + i * packs * VEC, pack, o);
+    if (larger) store_pack<uint8_t, VEC>(larger + i * packs * VEC, pack, above);
     assert_rows_in_range(bad);
   }
 }
 
-// grad_u[r] = -sum_{j: u[idx[r,j]] > u[r]} g[r]  +  sum_{slots (i, j) -> r: u[r] > u[i]} g[i],
-// g[i] = grad_out[i] / count[i]; the second sum runs over the inverse map in a fixed order.
+// grad_u[r] = -larger[r] g[r]  +  sum_{slots (i, j) -> r: u[r] > u[i]} g[i],  g[i] = grad_out[i] / count[i];
+// the sum runs over the inverse map in a fixed order.
 template <typename T, int VEC>
 __global__ void __launch_bounds__(kThreads) edge_relu_mean_backward_kernel(
-    const T* __restrict__ grad_out, const T* __restrict__ u, const int64_t* __restrict__ idx,
+    const T* __restrict__ grad_out, const T* __restrict__ u, const uint8_t* __restrict__ larger,
     const int64_t* __restrict__ counts, const int64_t* __restrict__ order, const int64_t* __restrict__ row_ptr,
     T* __restrict__ grad_u, int64_t n, int64_t k, int64_t packs) {
   using acc_t = at::opmath_type<T>;
@@ -56,19 +63,11 @@ __global__ void __launch_bounds__(kThreads) edge_relu_mean_backward_kernel(
     const int64_t row = r * packs * VEC;
     const Pack<T, VEC> ur = load_pack<T, VEC>(u + row, pack);
     const Pack<T, VEC> gr = load_pack<T, VEC>(grad_out + row, pack);
+    const Pack<uint8_t, VEC> lr = load_pack<uint8_t, VEC>(larger + row, pack);
     const acc_t cr = static_cast<acc_t>(counts[r]);
-    acc_t acc[VEC] = {};
-    bool bad = false;
-    for (int64_t j = 0; j < k; ++j) {
-      const int64_t q = idx[r * k + j];
-      if (!usable_row(q, n, bad)) continue;
-      const Pack<T, VEC> uq = load_pack<T, VEC>(u + q * packs * VEC, pack);
+    acc_t acc[VEC];
 #pragma unroll
-      for (int e = 0; e < VEC; ++e) {
-        if (static_cast<acc_t>(uq.v[e]) - static_cast<acc_t>(ur.v[e]) > acc_t(0))
-          acc[e] -= static_cast<acc_t>(gr.v[e]) / cr;
-      }
-    }
+    for (int e = 0; e < VEC; ++e) acc[e] = -static_cast<acc_t>(gr.v[e]) / cr * static_cast<acc_t>(lr.v[e]);
     const int64_t end = row_ptr[r + 1];
     for (int64_t p = row_ptr[r]; p < end; ++p) {
       const int64_t i = order[p] / k;
@@ -85,7 +84,6 @@ __global__ void __launch_bounds__(kThreads) edge_relu_mean_backward_kernel(
 #pragma unroll
     for (int e = 0; e < VEC; ++e) o.v[e] = static_cast<T>(acc[e]);
     store_pack<T, VEC>(grad_u + row, pack, o);
-    assert_rows_in_range(bad);
   }
 }
 
@@ -278,26 +276,30 @@ unsigned flat_blocks(int64_t items) {
   return static_cast<unsigned>(std::clamp<int64_t>((items + kThreads - 1) / kThreads, 1, kMaxBlocks));
 }
 
-at::Tensor edge_relu_mean_cuda(const at::Tensor& u, const at::Tensor& idx) {
+std::tuple<at::Tensor, at::Tensor> edge_relu_mean_cuda(const at::Tensor& u, const at::Tensor& idx, bool count_larger) {
   check_neighbourhoods(u, idx);
   const c10::cuda::CUDAGuard guard(u.device());
   const int64_t n = u.size(0), C = u.size(1), k = idx.size(1);
   at::Tensor out = at::empty_like(u);
-  if (n == 0 || C == 0) return out;
+  at::Tensor larger = larger_counts(u, idx, count_larger);
+  if (n == 0 || C == 0) return {out, larger};
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, u.scalar_type(), "edge_relu_mean_cuda", [&] {
     const scalar_t* U = u.const_data_ptr<scalar_t>();
     scalar_t* O = out.mutable_data_ptr<scalar_t>();
-    launch_rows<scalar_t>(n, C, {U, O}, [&](auto vec, dim3 grid, dim3 block, cudaStream_t stream) {
+    uint8_t* L = count_larger ? larger.mutable_data_ptr<uint8_t>() : nullptr;
+    launch_rows<scalar_t>(n, C, {U, O, L}, [&](auto vec, dim3 grid, dim3 block, cudaStream_t stream) {
       edge_relu_mean_kernel<scalar_t, decltype(vec)::value><<<grid, block, 0, stream>>>(
-          U, idx.const_data_ptr<int64_t>(), O, n, k, C / vec);
+          U, idx.const_data_ptr<int64_t>(), O, L, n, k, C / vec);
     });
   });
-  return out;
+  return {out, larger};
 }
 
-at::Tensor edge_relu_mean_backward_cuda(const at::Tensor& grad_out, const at::Tensor& u, const at::Tensor& idx) {
+at::Tensor edge_relu_mean_backward_cuda(const at::Tensor& grad_out, const at::Tensor& u, const at::Tensor& idx,
+                                        const at::Tensor& larger) {
   check_neighbourhoods(u, idx);
   check_grad(grad_out, u.sizes(), u);
+  check_larger(larger, u);
   const c10::cuda::CUDAGuard guard(u.device());
   const int64_t n = u.size(0), C = u.size(1), k = idx.size(1);
   at::Tensor grad_u = at::empty_like(u);
@@ -307,10 +309,11 @@ at::Tensor edge_relu_mean_backward_cuda(const at::Tensor& grad_out, const at::Te
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, u.scalar_type(), "edge_relu_mean_backward_cuda", [&] {
     const scalar_t* U = u.const_data_ptr<scalar_t>();
     const scalar_t* G = grad_out.const_data_ptr<scalar_t>();
+    const uint8_t* L = larger.const_data_ptr<uint8_t>();
     scalar_t* GU = grad_u.mutable_data_ptr<scalar_t>();
-    launch_rows<scalar_t>(n, C, {U, G, GU}, [&](auto vec, dim3 grid, dim3 block, cudaStream_t stream) {
+    launch_rows<scalar_t>(n, C, {U, G, GU, L}, [&](auto vec, dim3 grid, dim3 block, cudaStream_t stream) {
       edge_relu_mean_backward_kernel<scalar_t, decltype(vec)::value><<<grid, block, 0, stream>>>(
-          G, U, idx.const_data_ptr<int64_t>(), counts.const_data_ptr<int64_t>(), inv.order.const_data_ptr<int64_t>(),
+          G, U, L, counts.const_data_ptr<int64_t>(), inv.order.const_data_ptr<int64_t>(),
           inv.row_ptr.const_data_ptr<int64_t>(), GU, n, k, C / vec);
     });
   });

@@ -52,11 +52,16 @@ def _check_rows(name, x, idx, rows_match=False):
         _checks.check_index("idx", idx, x.shape[0])
 
 
+# The kernels keep per-channel counts of larger neighbours for the backward in uint8.
+_MAX_COUNTED_NEIGHBOURS = 255
+
+
 def edge_relu_mean(u, idx):
     _check_rows("u", u, idx, rows_match=True)
-    if not _backend.native():
-        return edge_relu_mean_reference(u, idx)
-    return ops().edge_relu_mean(u.contiguous(), idx.contiguous())
+    differentiable = u.requires_grad and torch.is_grad_enabled()
+    if not _backend.native() or (differentiable and idx.shape[1] > _MAX_COUNTED_NEIGHBOURS):
+        return edge_relu_mean_reference(u, idx)  # beyond 255 neighbours autograd goes through the reference
+    return ops().edge_relu_mean(u.contiguous(), idx.contiguous(), differentiable)[0]
 
 
 def gather_max(x, idx):
@@ -79,12 +84,12 @@ def gather_offset_linear(g, idx, offset, weight):
 
 # ---- fake kernels (shapes only), for torch.compile ----
 @register_fake("edge_relu_mean")
-def _edge_relu_mean_fake(u, idx):
-    return torch.empty_like(u)
+def _edge_relu_mean_fake(u, idx, count_larger=False):
+    return torch.empty_like(u), u.new_empty((u.shape[0] if count_larger else 0, u.shape[1]), dtype=torch.uint8)
 
 
 @register_fake("edge_relu_mean_backward")
-def _edge_relu_mean_backward_fake(grad_out, u, idx):
+def _edge_relu_mean_backward_fake(grad_out, u, idx, larger):
     return torch.empty_like(u)
 
 
@@ -111,12 +116,17 @@ def _gather_offset_linear_backward_fake(grad_out, idx, offset, weight, num_rows)
 
 # ---- autograd ----
 def _edge_setup(ctx, inputs, output):
-    ctx.save_for_backward(*inputs)
+    u, idx, _ = inputs
+    ctx.save_for_backward(u, idx, output[1])
+    ctx.mark_non_differentiable(output[1])
 
 
-def _edge_backward(ctx, grad_out):
-    u, idx = ctx.saved_tensors
-    return ops().edge_relu_mean_backward(grad_out.contiguous(), u, idx), None
+def _edge_backward(ctx, grad_out, _grad_larger):
+    u, idx, larger = ctx.saved_tensors
+    if larger.shape[0] != u.shape[0]:
+        raise RuntimeError("edge_relu_mean was called with count_larger=False, which keeps nothing for the "
+                           "backward; use msecnet.ops.edge_relu_mean, or pass count_larger=True")
+    return ops().edge_relu_mean_backward(grad_out.contiguous(), u, idx, larger), None, None
 
 
 def _max_setup(ctx, inputs, output):
