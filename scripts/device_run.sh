@@ -126,7 +126,10 @@ bench_inference_in() {
   (cd "$dir" && PYTHONPATH=$dir python benchmarks/bench_inference.py --device cuda --d-fused ${INFER_WIDTHS:-256 512 1024} \
      --backends native --repeats 5 ${INFER_ARGS:-} --json "$LOGS/$name.json" "$@")
 }
-step_bench-infer() { bench_inference_in "$PWD" bench_inference --profile "$LOGS/profile_inference.txt"; }
+# INFER_TAG names a second run's files in the same call (bench_inference$INFER_TAG.json, its profile).
+step_bench-infer() {
+  bench_inference_in "$PWD" "bench_inference${INFER_TAG:-}" --profile "$LOGS/profile_inference${INFER_TAG:-}.txt"
+}
 # The same benchmark on a copy of the tree with the files under .carry/baseline/ (repository paths)
 # in place of the working tree's: an A/B of a Python change in one call, on one machine.
 step_bench-infer-baseline() {
