@@ -215,9 +215,18 @@ def test_cover_passes_do_not_change_the_normals(model, cloud):
         np.testing.assert_array_equal(estimate_normals(cloud, cover_candidates=counts, **run), default)
 
 
+def test_merge_chunks_do_not_change_the_normals(model, cloud, monkeypatch):
+    """Predictions are merged many batches at a time; any chunk size gives the same normals."""
+    run = dict(model=model, device="cpu", patch_size=PATCH, batch_size=8, seed=2)
+    default = estimate_normals(cloud, **run)
+    for chunk in (8, 20, 1 << 20):  # a batch each, not a multiple of the batch, every patch at once
+        monkeypatch.setattr(estimate, "PATCH_CHUNK", chunk)
+        np.testing.assert_array_equal(estimate_normals(cloud, **run), default)
+
+
 def test_cover_passes_report_their_progress():
     points = sphere(3000)
-    steps = list(cover_passes(points, patch_size=60, seed=1))
+    steps = list(cover_passes(points, patch_size=60, seed=1, first_candidates=16, max_candidates=64))
     assert [s.done for s in steps] == [False] * (len(steps) - 1) + [True] and len(steps) > 2
     covered = [s.covered for s in steps]
     assert covered == sorted(covered) and covered[-1] == len(points) and covered[0] < len(points)

@@ -19,7 +19,10 @@ from .merge import MERGES, NormalMerger, merge_plan
 
 PRECISIONS = {"fp32": None, "tf32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 _SHOW_BAR_FROM = 1_000_000  # points; smaller clouds finish before a bar is worth drawing
-_BATCHES_AHEAD = 4  # batches the host may queue ahead of the GPU: ~3 MB of patches and plans each
+_BATCHES_AHEAD = 4  # batches the host may queue ahead of the GPU: ~3 MB of patches each
+# Patches merged at once (rounded up to whole batches): one merge plan (one host sync, a dozen waves of
+# small kernels) per chunk rather than per batch; ~30 MB of rows and predictions at 700.
+PATCH_CHUNK = 2048
 
 
 def estimate_normals(points, model=None, device=None, precision="fp32", batch_size=128, merge="ema",
@@ -96,10 +99,12 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
 
 def _cover_and_merge(xyz, passes, forward, merger, stage, bar):
     """The cover's passes feed a queue of patches in cover order; each full batch (and at the end the
-    rest) goes through the network and into the merge, so the network runs while later passes are
-    still choosing their centres. Returns the merged unit normals."""
+    rest) goes through the network as soon as it is filled, so the network runs while later passes
+    are still choosing their centres. Predictions are merged a chunk of about PATCH_CHUNK patches at
+    a time (one merge plan, one host sync, per chunk). Returns the merged unit normals."""
     streams = _Streams(xyz.device)
     queue, queued, shown = [], 0, 0  # Patches waiting for a batch; patches so far; points covered shown
+    rows, predictions = [], []  # of the chunk's batches that ran, waiting for the merge
     batch_size = forward.batch_size
     for step in _timed(passes, streams, stage):
         with streams.cover(), stage("patches"):
@@ -110,14 +115,20 @@ def _cover_and_merge(xyz, passes, forward, merger, stage, bar):
         while queue and (step.done or sum(map(len, queue)) >= batch_size):
             with streams.cover(), stage("patches"):
                 batch = _take(queue, batch_size)
-            with streams.cover(), stage("merge"):
-                plan = merge_plan(batch.idx)  # needs only the rows: made on the cover's stream
-            streams.hand_over(batch.xyz, batch.rotation, plan.rows, plan.entries, plan.wave_rows)
+            streams.hand_over(batch.xyz, batch.rotation)
             with stage("forward"):
                 predicted = forward(batch.xyz, batches_known=-(-queued // batch_size))
             with stage("merge"):
-                merger.apply(plan, batch.from_frame(predicted.float()))
+                predictions.append(batch.from_frame(predicted.float()))
+            rows.append(batch.idx)
             streams.throttle()
+            if len(rows) * batch_size >= PATCH_CHUNK or (step.done and not queue):
+                with streams.cover(), stage("merge"):
+                    plan = merge_plan(torch.cat(rows))  # needs only the rows: made on the cover's stream
+                streams.hand_over(plan.rows, plan.entries, plan.wave_rows)
+                with stage("merge"):
+                    merger.apply(plan, torch.cat(predictions))
+                rows, predictions = [], []
     streams.finish()
     return merger.result()
 
