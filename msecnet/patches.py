@@ -1,7 +1,7 @@
 """Patches as MSECNet sees them (MSECNET.md §1): the k = 700 nearest neighbours of a centre (row 0
 is the centre), translated to the centre, scaled into the unit ball and rotated into their PCA frame.
 Shared by training and full-cloud inference; everything stays on the points' device."""
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import torch
 
@@ -25,20 +25,6 @@ class Patches:
         """Vectors (P, k, 3) in the patch frame (predictions) -> cloud axes."""
         return vectors @ self.rotation.transpose(1, 2)
 
-    def __len__(self):
-        return self.idx.shape[0]
-
-    def __getitem__(self, rows):
-        """The patches at `rows` (a slice or index tensor)."""
-        return Patches(*(getattr(self, f.name)[rows] for f in fields(self)))
-
-    @staticmethod
-    def cat(parts):
-        """One Patches of several, in order."""
-        if len(parts) == 1:
-            return parts[0]
-        return Patches(*(torch.cat([getattr(p, f.name) for p in parts]) for f in fields(Patches)))
-
 
 def pca_frames(xyz):
     """Rotation U (P, 3, 3) per patch: eigenvectors of the covariance about the patch mean, by
@@ -57,13 +43,7 @@ def extract_patches(points, centers, k=PATCH_SIZE, offsets=None, center_offsets=
             f"the cloud has {points.shape[0]} points but a patch needs k={k}; MSECNet works on "
             f"clouds of at least {k} points (upsample the cloud, or pass a smaller patch size)")
     idx, dist2 = neighbourhoods(points, centers, k, offsets, center_offsets)
-    return patches_of(points, idx, dist2)
-
-
-def patches_of(points, idx, dist2):
-    """The patches of neighbourhoods already found (`neighbourhoods`' idx, centre in column 0, and
-    dist2), e.g. by the patch cover, which searches them anyway."""
-    local = points[idx] - points[idx[:, 0]].unsqueeze(1)
+    local = points[idx] - points[centers].unsqueeze(1)
     scale = dist2[:, -1:].sqrt().clamp_min(torch.finfo(dist2.dtype).tiny).unsqueeze(-1).to(points.dtype)
     local = local / scale
     rotation = pca_frames(local)

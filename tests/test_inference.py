@@ -10,10 +10,9 @@ import torch
 
 from msecnet import io, ops
 from msecnet.cli import main as cli_main
-from msecnet.inference import NormalMerger, cover_reference, estimate, estimate_normals, patch_cover
-from msecnet.inference.cover import cover_passes, neighbourhoods
+from msecnet.inference import NormalMerger, cover_reference, estimate_normals, patch_cover
+from msecnet.inference.cover import neighbourhoods
 from msecnet.model import MSECNet
-from msecnet.patches import extract_patches
 from msecnet.pretrained import load_weights, save_weights
 
 
@@ -191,49 +190,24 @@ def test_torch_in_torch_out_same_seed_same_normals(numpy_normals, model, cloud):
     assert model.training is False
 
 
-def test_estimate_normals_equals_its_definition(model, cloud):
-    """The pipeline (cover passes feeding batches, merge plans made ahead) gives, bit for bit on the
-    CPU, what the definition does: the whole cover, then patches, network and merge batch by batch."""
-    points = torch.from_numpy(cloud)
-    xyz = estimate.centred(points, "cpu")
-    with torch.inference_mode():
-        centers = patch_cover(xyz, patch_size=PATCH, seed=2)
-        merger = NormalMerger(len(xyz), "cpu")
-        for start in range(0, len(centers), 8):
-            patches = extract_patches(xyz, centers[start:start + 8], k=PATCH)
-            merger.update(patches.idx, patches.from_frame(model(patches.xyz)))
-        expected = merger.result()
-    normals = estimate_normals(points, model=model, device="cpu", patch_size=PATCH, batch_size=8, seed=2)
-    assert torch.equal(normals, torch.nn.functional.normalize(expected, dim=1))  # the caller's float32, renormalised
+def test_patch_chunks_do_not_change_the_normals(model, cloud, monkeypatch):
+    """Patches are built and merged for many batches at once; any chunk size gives the same normals
+    (on the CPU bit for bit; the orchestration is the same on every device)."""
+    from msecnet.inference import estimate
+    run = dict(model=model, device="cpu", patch_size=PATCH, batch_size=8, seed=2)
+    monkeypatch.setattr(estimate, "PATCH_CHUNK", 8)  # one batch per chunk: the per-batch build
+    per_batch = estimate_normals(cloud, **run)
+    monkeypatch.setattr(estimate, "PATCH_CHUNK", 20)  # not a multiple of the batch: rounds to 16
+    np.testing.assert_array_equal(estimate_normals(cloud, **run), per_batch)
+    monkeypatch.setattr(estimate, "PATCH_CHUNK", 4096)  # every patch at once
+    np.testing.assert_array_equal(estimate_normals(cloud, **run), per_batch)
 
 
-def test_cover_passes_do_not_change_the_normals(model, cloud):
-    """Batches take patches across the cover's passes: passes of other sizes give the same normals."""
+def test_cover_candidate_counts_do_not_change_the_normals(model, cloud):
     run = dict(model=model, device="cpu", patch_size=PATCH, batch_size=8, seed=2)
     default = estimate_normals(cloud, **run)
-    for counts in ((1, 3), (5, 13), (4096, 4096)):  # passes smaller, not a multiple of, larger than a batch
+    for counts in ((1, 3), (5, 13), (4096, 4096)):  # many tiny passes, odd sizes, one pass
         np.testing.assert_array_equal(estimate_normals(cloud, cover_candidates=counts, **run), default)
-
-
-def test_merge_chunks_do_not_change_the_normals(model, cloud, monkeypatch):
-    """Predictions are merged many batches at a time; any chunk size gives the same normals."""
-    run = dict(model=model, device="cpu", patch_size=PATCH, batch_size=8, seed=2)
-    default = estimate_normals(cloud, **run)
-    for chunk in (8, 20, 1 << 20):  # a batch each, not a multiple of the batch, every patch at once
-        monkeypatch.setattr(estimate, "PATCH_CHUNK", chunk)
-        np.testing.assert_array_equal(estimate_normals(cloud, **run), default)
-
-
-def test_cover_passes_report_their_progress():
-    points = sphere(3000)
-    steps = list(cover_passes(points, patch_size=60, seed=1, first_candidates=16, max_candidates=64))
-    assert [s.done for s in steps] == [False] * (len(steps) - 1) + [True] and len(steps) > 2
-    covered = [s.covered for s in steps]
-    assert covered == sorted(covered) and covered[-1] == len(points) and covered[0] < len(points)
-    assert torch.equal(torch.cat([s.centers for s in steps]), patch_cover(points, patch_size=60, seed=1))
-    for s in steps:  # each pass's patches, as `neighbourhoods` finds them
-        idx, dist2 = neighbourhoods(points, s.centers, 60)
-        assert torch.equal(s.idx, idx) and torch.equal(s.dist2, dist2)
 
 
 def test_same_seed_same_normals_on_each_device(model, cloud, device):
@@ -282,16 +256,16 @@ def test_cover_candidate_counts_must_be_positive():
 
 def test_a_short_last_batch_replays_a_smaller_graph(model):
     from msecnet.inference.estimate import _BatchForward
-    forward = _BatchForward(model, "fp32", torch.device("cpu"), 128, PATCH, None, False)
+    forward = _BatchForward(model, "fp32", torch.device("cpu"), 128, PATCH, None, False, 4)
     assert [forward.graph_size(n) for n in (1, 16, 32, 33, 100, 127, 128)] == [32, 32, 32, 64, 128, 128, 128]
-    assert _BatchForward(model, "fp32", torch.device("cpu"), 3, PATCH, None, False).graph_size(2) == 2
+    assert _BatchForward(model, "fp32", torch.device("cpu"), 3, PATCH, None, False, 4).graph_size(2) == 2
     # a compiled network keeps one size: a new one would compile again
-    assert _BatchForward(model, "fp32", torch.device("cpu"), 128, PATCH, None, True).graph_size(16) == 128
+    assert _BatchForward(model, "fp32", torch.device("cpu"), 128, PATCH, None, True, 4).graph_size(16) == 128
 
 
 def test_a_compiled_network_gets_full_batches_only(model):
     from msecnet.inference.estimate import _BatchForward
-    forward = _BatchForward(model, "fp32", torch.device("cpu"), 8, PATCH, None, True)
+    forward = _BatchForward(model, "fp32", torch.device("cpu"), 8, PATCH, None, True, 2)
     sizes = []
     forward.net = lambda xyz: sizes.append(xyz.shape[0]) or xyz[:, 0] * 2  # stands in for the compiled model
     xyz = torch.rand(3, PATCH, 3)
@@ -300,7 +274,7 @@ def test_a_compiled_network_gets_full_batches_only(model):
 
 def test_graph_sizes_are_recorded_once_and_replayed(model, monkeypatch):
     # The recording logic without a GPU: "graphs" that run the eager forward on the padded batch.
-    from msecnet.inference import graphs
+    from msecnet.inference import estimate, graphs
     recorded = {}
 
     class FakeGraph:
@@ -318,7 +292,7 @@ def test_graph_sizes_are_recorded_once_and_replayed(model, monkeypatch):
     batches = [torch.randn(n, PATCH, 3) for n in (8, 8, 3)]
 
     def call(batches, record=True):
-        forward = estimate._BatchForward(model, "fp32", torch.device("cpu"), 8, PATCH, None, False)
+        forward = estimate._BatchForward(model, "fp32", torch.device("cpu"), 8, PATCH, None, False, len(batches))
         forward.usable, forward.record = True, record  # as on CUDA with our kernels
         with torch.inference_mode():
             for xyz in batches:

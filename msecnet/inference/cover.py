@@ -21,8 +21,6 @@ would not beat b. It stops early where the reference stops, at the first centre 
 point is covered. Two host syncs per pass (the kNN adds none); 3 passes for 100 000 points with the
 default candidate counts.
 """
-from dataclasses import dataclass
-
 import torch
 
 from ..ops import _backend
@@ -84,29 +82,11 @@ def cover_reference(points, patch_size=PATCH_SIZE, seed=0):
     return torch.cat(centers)
 
 
-@dataclass
-class CoverPass:
-    """The centres one pass of `cover_passes` accepted, in selection order, with their patches'
-    neighbourhoods (as `neighbourhoods` gives them: centre first, squared distances ascending)."""
-    centers: torch.Tensor  # (m,) int64 rows
-    idx: torch.Tensor      # (m, patch_size) int64 rows
-    dist2: torch.Tensor    # (m, patch_size)
-    covered: int           # points covered once this pass's patches are counted
-    done: bool             # every point is covered: the last pass
-
-
 def patch_cover(points, patch_size=PATCH_SIZE, seed=0, first_candidates=512, max_candidates=1024):
     """The same cover as `cover_reference`, many centres per pass (see the module docstring).
     Returns int64 centre rows in selection order, on the points' device. The candidate counts (the
     first pass's, and the cap of later ones, which take twice what the pass before accepted) trade
     passes against the size of each pass's kNN and table; any values give the same cover."""
-    passes = cover_passes(points, patch_size, seed, first_candidates, max_candidates)
-    return torch.cat([step.centers for step in passes])
-
-
-def cover_passes(points, patch_size=PATCH_SIZE, seed=0, first_candidates=512, max_candidates=1024):
-    """`patch_cover` a pass at a time: yields a `CoverPass` per pass, so patches can be built and run
-    while later passes are still choosing their centres."""
     _check(points, patch_size)
     _check_positive(first_candidates=first_candidates, max_candidates=max_candidates)
     n, inner = points.shape[0], inner_size(patch_size)
@@ -114,7 +94,7 @@ def cover_passes(points, patch_size=PATCH_SIZE, seed=0, first_candidates=512, ma
     potential = initial_potential(n, seed, device)
     covered = torch.zeros(n, dtype=torch.bool, device=device)
     slot = torch.full((n,), -1, dtype=torch.int64, device=device)  # a row's place among the candidates
-    never = torch.iinfo(torch.int64).max
+    chosen = []
     candidates = first_candidates
     while True:
         order = torch.sort(potential, stable=True).indices  # (potential, index) order
@@ -140,17 +120,16 @@ def cover_passes(points, patch_size=PATCH_SIZE, seed=0, first_candidates=512, ma
         picks = replay(cand_potential, cand_rows, bound, table.view(m, m)).to(device)
         # the reference stops as soon as every point is covered: cut the picks there
         rank = torch.arange(picks.numel(), device=device)
-        first_cover = torch.full((n,), never, dtype=torch.int64, device=device)
+        first_cover = torch.full((n,), torch.iinfo(torch.int64).max, dtype=torch.int64, device=device)
         first_cover.scatter_reduce_(0, idx[picks].reshape(-1), rank.repeat_interleave(patch_size), "amin")
-        last_needed, reached = torch.stack([torch.where(covered, -1, first_cover).max(),
-                                            (covered | (first_cover != never)).sum()]).tolist()  # second sync
+        last_needed = int(torch.where(covered, -1, first_cover).max())  # the pass's second sync
         done = last_needed < picks.numel()
         picks = picks[:last_needed + 1] if done else picks
         covered[idx[picks].reshape(-1)] = True
         potential.index_add_(0, idx[picks, :inner].reshape(-1), increments[picks].reshape(-1))
-        yield CoverPass(cand[picks], idx[picks], dist2[picks], n if done else reached, done)
+        chosen.append(cand[picks])
         if done:
-            return
+            return torch.cat(chosen)
         candidates = min(max(2 * picks.numel(), 32), max_candidates)
 
 

@@ -3,7 +3,6 @@ run the model on batches of patches, rotate the predictions back and merge them 
 
 Everything after loading runs on one device; memory is O(n) for the cloud plus O(batch_size) for the
 patches in flight, so clouds of tens of millions of points stream through in batches."""
-import collections
 import contextlib
 import time
 
@@ -11,17 +10,17 @@ import numpy as np
 import torch
 
 from ..ops import _backend
-from ..patches import PATCH_SIZE, Patches, patches_of
+from ..patches import PATCH_SIZE, extract_patches
 from ..utils import progress as progress_bar
 from . import graphs
-from .cover import cover_passes
-from .merge import MERGES, NormalMerger, merge_plan
+from .cover import patch_cover
+from .merge import MERGES, NormalMerger
 
 PRECISIONS = {"fp32": None, "tf32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
-_SHOW_BAR_FROM = 1_000_000  # points; smaller clouds finish before a bar is worth drawing
-_BATCHES_AHEAD = 4  # batches the host may queue ahead of the GPU: ~3 MB of patches each
-# Patches merged at once (rounded up to whole batches): one merge plan (one host sync, a dozen waves of
-# small kernels) per chunk rather than per batch; ~30 MB of rows and predictions at 700.
+_SHOW_BAR_FROM = 20  # batches; shorter runs finish before a bar is worth drawing
+# Patches are built and merged for about this many centres at once (a whole number of batches):
+# one kNN call (one search grid over the cloud) and one merge (one host sync, a few dozen small
+# kernels) per chunk rather than per batch; ~75 MB of patches and predictions at 700.
 PATCH_CHUNK = 2048
 
 
@@ -76,122 +75,42 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
         model = load_pretrained(device=device)
     model = model.to(device)
     stage = _StageTimer(timings, device)
+
     xyz = centred(tensor, device)
-    forward = _BatchForward(model, precision, device, batch_size, patch_size, cuda_graphs, compile)
-    if progress is None:  # None lets the bar decide by whether stderr is a terminal
-        hide = True if xyz.shape[0] < _SHOW_BAR_FROM else None
-    else:
-        hide = not progress
+
     was_training = model.training
     model.eval()
     try:
-        with torch.inference_mode(), _tf32(False), progress_bar(  # patches, rotations and merge in strict fp32
-                total=xyz.shape[0], desc="msecnet", unit="pt", disable=hide) as bar:
-            passes = cover_passes(xyz, patch_size, seed, *(cover_candidates or ()))
-            normals = _cover_and_merge(xyz, passes, forward, NormalMerger(xyz.shape[0], device, merge), stage, bar)
+        with torch.inference_mode(), _tf32(False):  # patches, rotations and merge in strict fp32
+            with stage("cover"):
+                centers = patch_cover(xyz, patch_size, seed, *(cover_candidates or ()))
+            merger = NormalMerger(xyz.shape[0], device, merge)
+            batches = range(0, centers.shape[0], batch_size)
+            forward = _BatchForward(model, precision, device, batch_size, patch_size, cuda_graphs, compile,
+                                    len(batches))
+            if progress is None:  # None lets the bar decide by whether stderr is a terminal
+                hide = True if len(batches) < _SHOW_BAR_FROM else None
+            else:
+                hide = not progress
+            chunk = batch_size * max(1, PATCH_CHUNK // batch_size)
+            for start in progress_bar(batches, desc="msecnet patches", unit="batch", disable=hide):
+                at = start % chunk
+                if at == 0:
+                    with stage("patches"):
+                        built = extract_patches(xyz, centers[start:start + chunk], k=patch_size)
+                        predicted = torch.empty_like(built.xyz)
+                with stage("forward"):
+                    predicted[at:at + batch_size] = forward(built.xyz[at:at + batch_size])
+                if at + batch_size >= built.idx.shape[0]:  # the chunk's last batch
+                    with stage("merge"):
+                        merger.update(built.idx, built.from_frame(predicted))
+            normals = merger.result()
     finally:
         model.train(was_training)
     if oriented:
         from ..surface.orient import orient_normals
         normals = orient_normals(tensor, normals, viewpoint=viewpoint)
     return restore(normals)
-
-
-def _cover_and_merge(xyz, passes, forward, merger, stage, bar):
-    """The cover's passes feed a queue of patches in cover order; each full batch (and at the end the
-    rest) goes through the network as soon as it is filled, so the network runs while later passes
-    are still choosing their centres. Predictions are merged a chunk of about PATCH_CHUNK patches at
-    a time (one merge plan, one host sync, per chunk). Returns the merged unit normals."""
-    streams = _Streams(xyz.device)
-    queue, queued, shown = [], 0, 0  # Patches waiting for a batch; patches so far; points covered shown
-    rows, predictions = [], []  # of the chunk's batches that ran, waiting for the merge
-    batch_size = forward.batch_size
-    for step in _timed(passes, streams, stage):
-        with streams.cover(), stage("patches"):
-            queue.append(patches_of(xyz, step.idx, step.dist2))
-        queued += len(step.centers)
-        bar.update(step.covered - shown)
-        shown = step.covered
-        while queue and (step.done or sum(map(len, queue)) >= batch_size):
-            with streams.cover(), stage("patches"):
-                batch = _take(queue, batch_size)
-            streams.hand_over(batch.xyz, batch.rotation)
-            with stage("forward"):
-                predicted = forward(batch.xyz, batches_known=-(-queued // batch_size))
-            with stage("merge"):
-                predictions.append(batch.from_frame(predicted.float()))
-            rows.append(batch.idx)
-            streams.throttle()
-            if len(rows) * batch_size >= PATCH_CHUNK or (step.done and not queue):
-                with streams.cover(), stage("merge"):
-                    plan = merge_plan(torch.cat(rows))  # needs only the rows: made on the cover's stream
-                streams.hand_over(plan.rows, plan.entries, plan.wave_rows)
-                with stage("merge"):
-                    merger.apply(plan, torch.cat(predictions))
-                rows, predictions = [], []
-    streams.finish()
-    return merger.result()
-
-
-def _timed(passes, streams, stage):
-    """The cover's passes, each computed on the cover's stream inside the "cover" stage."""
-    while True:
-        with streams.cover(), stage("cover"):
-            step = next(passes, None)
-        if step is None:
-            return
-        yield step
-
-
-def _take(queue, n):
-    """The first n queued patches (fewer if the queue holds fewer), removed from the queue."""
-    taken = []
-    while queue and n:
-        head = queue[0]
-        if len(head) <= n:
-            taken.append(queue.pop(0))
-        else:
-            taken.append(head[:n])
-            queue[0] = head[n:]
-        n -= len(taken[-1])
-    return Patches.cat(taken)
-
-
-class _Streams:
-    """On CUDA the cover and the patch building run on a high-priority stream of their own while the
-    caller's stream runs the network and the merge: the cover's host syncs then wait for the cover's
-    work alone, and its small kernels get the SMs as soon as they are queued, between the network's.
-    The host runs at most _BATCHES_AHEAD batches ahead of the GPU (bounded memory on huge clouds).
-    On the CPU everything runs in order and this does nothing."""
-
-    def __init__(self, device):
-        self.cuda = device.type == "cuda"
-        self.in_flight = collections.deque()
-        if self.cuda:
-            self.main = torch.cuda.current_stream(device)
-            self.side = torch.cuda.Stream(device, priority=-1)
-            self.side.wait_stream(self.main)  # the points were prepared on the caller's stream
-
-    def cover(self):
-        return torch.cuda.stream(self.side) if self.cuda else contextlib.nullcontext()
-
-    def hand_over(self, *tensors):
-        """The caller's stream waits for the cover's work so far and keeps `tensors` (made on the
-        cover's stream) from being reused until it has read them."""
-        if self.cuda:
-            self.main.wait_stream(self.side)
-            for t in tensors:
-                t.record_stream(self.main)
-
-    def throttle(self):
-        if self.cuda:
-            self.in_flight.append(self.main.record_event())
-            if len(self.in_flight) > _BATCHES_AHEAD:
-                self.in_flight.popleft().synchronize()
-
-    def finish(self):
-        if self.cuda:
-            self.main.wait_stream(self.side)
 
 
 def centred(points, device):
@@ -274,20 +193,19 @@ def _forward(model, xyz, precision, device):
 class _BatchForward:
     """The network on one batch of patches: eagerly (compiled or not), or replayed from a CUDA graph.
     With `cuda_graphs` None, graphs are recorded on CUDA (with our kernels: the pure-PyTorch
-    references read offsets back to the host, which a capture forbids) once a run is known to take
-    at least 3 batches: each graph size is first run eagerly as the warm-up (and the compilation),
-    then captured; recorded graphs are reused by later calls. A shorter last batch gets a graph of its
+    references read offsets back to the host, which a capture forbids) for runs of at least 3
+    batches: each graph size is first run eagerly as the warm-up (and the compilation), then
+    captured; recorded graphs are reused by later calls. A shorter last batch gets a graph of its
     own size only from the second time that size is asked for (a one-off cloud would pay a capture
     it never replays); until then it replays the full-batch graph, padded."""
 
-    def __init__(self, model, precision, device, batch_size, patch_size, cuda_graphs, compile):
+    def __init__(self, model, precision, device, batch_size, patch_size, cuda_graphs, compile, num_batches):
         self.model, self.precision, self.device, self.batch_size = model, precision, device, batch_size
-        self.compile, self.cuda_graphs = compile, cuda_graphs
+        self.compile = compile
         self.net = torch.compile(model, dynamic=False) if compile else model
         self.config = (patch_size, precision, device, compile)  # with the size, what a graph is keyed on
         self.usable = cuda_graphs is not False and device.type == "cuda" and _backend.native()
-        self.record = self.usable and bool(cuda_graphs)  # `batches_known` may switch it on
-        self.failed = False  # a capture failed (and warned): no further attempts in this call
+        self.record = self.usable and (cuda_graphs or num_batches >= 3)
         self.graphs = {}  # graph size -> the recorded graph, for this call
 
     def graph_size(self, n):
@@ -308,13 +226,9 @@ class _BatchForward:
             self.graphs[size] = graph
         return graph
 
-    def __call__(self, xyz, batches_known=0):
-        """The network's output for xyz (P <= batch_size, patch_size, 3); `batches_known`: how many
-        batches this run is known to have so far (what decides recording when cuda_graphs is None)."""
+    def __call__(self, xyz):
         if not self.usable:
             return self.eager(xyz)
-        if self.cuda_graphs is None and batches_known >= 3 and not self.failed:
-            self.record = True
         size = self.graph_size(xyz.shape[0])
         graph = self._graph(size)
         if graph is None and size < self.batch_size and not (
@@ -327,8 +241,8 @@ class _BatchForward:
             return self.eager(xyz)
         raw = self.eager(graphs.pad(xyz, size))[:xyz.shape[0]]  # the warm-up, at the graph's size
         graph = graphs.capture(self.model, self.eager, size, *self.config)
-        if graph is None:
-            self.record, self.failed = False, True
+        if graph is None:  # the capture failed (and warned): no further attempts in this call
+            self.record = False
         else:
             self.graphs[size] = graph
         return raw

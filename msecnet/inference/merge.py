@@ -9,8 +9,6 @@ A point occurs at most once per patch, so the order is fully defined by the patc
 runs in waves: wave r updates every point's r-th prediction of the batch at once (no point repeats
 within a wave), so the result equals the sequential definition exactly and is deterministic.
 """
-from dataclasses import dataclass
-
 import torch
 
 MERGES = {"ema": (0.9, 0.1), "mean": (1.0, 1.0)}  # (decay of the running value, weight of a new one)
@@ -28,19 +26,26 @@ class NormalMerger:
 
     def update(self, idx, normals):
         """Fold in patches idx (P, k) int64 rows with predictions normals (P, k, 3), in row order."""
-        self.apply(merge_plan(idx), normals)
-
-    def apply(self, plan, normals):
-        """`update` with the patches' `plan` made beforehand (it needs no predictions); no host sync."""
-        wave_vectors = normals.reshape(-1, 3).float()[plan.entries]
+        rows = idx.reshape(-1)
+        vectors = normals.reshape(-1, 3).float()
+        by_point = torch.sort(rows, stable=True)  # groups a point's entries, keeping patch order
+        sorted_rows = by_point.values
+        pos = torch.arange(rows.numel(), device=rows.device)
+        # rank of the entry within its point: its position minus where the point's run begins (a
+        # binary search; the CUDA cummax with indices was 0.8 ms for 280 000 entries)
+        wave = pos - torch.searchsorted(sorted_rows, sorted_rows)
+        by_wave = torch.sort(wave, stable=True)
+        entries = by_point.indices[by_wave.indices]
+        sizes = torch.bincount(by_wave.values).tolist()  # one sync per batch
+        wave_rows, wave_vectors = rows[entries], vectors[entries]  # gathered once; each wave is a slice
         begin = 0
-        for size in plan.wave_sizes:  # each wave is a slice of the entries gathered once
-            r, n = plan.wave_rows[begin:begin + size], wave_vectors[begin:begin + size]
+        for size in sizes:
+            r, n = wave_rows[begin:begin + size], wave_vectors[begin:begin + size]
             begin += size
             current = self.pred[r]
             sign = torch.where((current * n).sum(1, keepdim=True) < 0, -1.0, 1.0)
             self.pred[r] = self.decay * current + self.gain * sign * n
-        self.count.index_add_(0, plan.rows, torch.ones_like(plan.rows, dtype=torch.int32))
+        self.count.index_add_(0, rows, torch.ones_like(rows, dtype=torch.int32))
 
     def result(self):
         """Unit normals (n, 3) float32; every point must have received at least one prediction."""
@@ -49,26 +54,3 @@ class NormalMerger:
             raise RuntimeError(f"{missing.numel()} points received no prediction (first rows: "
                                f"{missing[:10].tolist()}); the patch cover is incomplete")
         return torch.nn.functional.normalize(self.pred, dim=1)
-
-
-@dataclass
-class MergePlan:
-    """The order in which `NormalMerger.apply` folds a batch's entries."""
-    rows: torch.Tensor       # (P*k,) the patches' rows, flattened
-    entries: torch.Tensor    # entry numbers sorted by wave (then by point)
-    wave_rows: torch.Tensor  # rows[entries]
-    wave_sizes: list         # entries per wave
-
-
-def merge_plan(idx):
-    """The `MergePlan` of patches idx (P, k) int64 rows; one host sync (the wave sizes)."""
-    rows = idx.reshape(-1)
-    by_point = torch.sort(rows, stable=True)  # groups a point's entries, keeping patch order
-    sorted_rows = by_point.values
-    pos = torch.arange(rows.numel(), device=rows.device)
-    # rank of the entry within its point: its position minus where the point's run begins (a binary
-    # search; the CUDA cummax with indices was 0.8 ms for 280 000 entries)
-    wave = pos - torch.searchsorted(sorted_rows, sorted_rows)
-    by_wave = torch.sort(wave, stable=True)
-    entries = by_point.indices[by_wave.indices]
-    return MergePlan(rows, entries, rows[entries], torch.bincount(by_wave.values).tolist())
