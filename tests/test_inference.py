@@ -285,8 +285,8 @@ def test_graph_sizes_are_recorded_once_and_replayed(model, monkeypatch):
             self.replays += 1
             return self.forward(graphs.pad(xyz, self.size))[:xyz.shape[0]]
 
-    monkeypatch.setattr(graphs, "cached", lambda model, size, *config: recorded.get(size))
-    monkeypatch.setattr(graphs, "capture", lambda model, forward, size, *config:
+    monkeypatch.setattr(graphs, "cached", lambda model, size, *config, **identity: recorded.get(size))
+    monkeypatch.setattr(graphs, "capture", lambda model, forward, size, *config, **identity:
                         recorded.setdefault(size, FakeGraph(forward, size)))
     graphs.clear_cache()  # no earlier requests
     batches = [torch.randn(n, PATCH, 3) for n in (8, 8, 3)]

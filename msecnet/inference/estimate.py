@@ -207,6 +207,7 @@ class _BatchForward:
         self.usable = cuda_graphs is not False and device.type == "cuda" and _backend.native()
         self.record = self.usable and (cuda_graphs or num_batches >= 3)
         self.graphs = {}  # graph size -> the recorded graph, for this call
+        self.identity = graphs.identity(model) if self.usable else None  # once per call: ~0.4 ms on a 2-core CPU
 
     def graph_size(self, n):
         """Full batches replay the batch-size graph. A shorter last batch replays the smallest one
@@ -221,7 +222,7 @@ class _BatchForward:
     def _graph(self, size):
         graph = self.graphs.get(size)
         if graph is None:
-            graph = graphs.cached(self.model, size, *self.config)
+            graph = graphs.cached(self.model, size, *self.config, model_identity=self.identity)
         if graph is not None:
             self.graphs[size] = graph
         return graph
@@ -232,7 +233,7 @@ class _BatchForward:
         size = self.graph_size(xyz.shape[0])
         graph = self._graph(size)
         if graph is None and size < self.batch_size and not (
-                self.record and graphs.asked_before(self.model, size, *self.config)):
+                self.record and graphs.asked_before(self.model, size, *self.config, model_identity=self.identity)):
             size = self.batch_size
             graph = self._graph(size)
         if graph is not None:
@@ -240,7 +241,7 @@ class _BatchForward:
         if not self.record:
             return self.eager(xyz)
         raw = self.eager(graphs.pad(xyz, size))[:xyz.shape[0]]  # the warm-up, at the graph's size
-        graph = graphs.capture(self.model, self.eager, size, *self.config)
+        graph = graphs.capture(self.model, self.eager, size, *self.config, model_identity=self.identity)
         if graph is None:  # the capture failed (and warned): no further attempts in this call
             self.record = False
         else:

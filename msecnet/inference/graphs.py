@@ -53,14 +53,20 @@ def pad(xyz, size):
     return torch.cat([xyz, xyz[:1].expand(size - xyz.shape[0], *xyz.shape[1:])])
 
 
-def _key(model, batch_size, patch_size, precision, device, compiled):
+def identity(model):
+    """What a capture of `model` depends on: the model object and where its parameters and buffers
+    live (a few hundred tensors: callers that ask several times in a row pass it in)."""
     tensors = [t.data_ptr() for t in model.parameters()] + [t.data_ptr() for t in model.buffers()]
-    return id(model), tuple(tensors), batch_size, patch_size, precision, str(device), compiled
+    return id(model), tuple(tensors)
 
 
-def cached(model, batch_size, patch_size, precision, device, compiled):
+def _key(model, batch_size, patch_size, precision, device, compiled, model_identity):
+    return *(model_identity or identity(model)), batch_size, patch_size, precision, str(device), compiled
+
+
+def cached(model, batch_size, patch_size, precision, device, compiled, model_identity=None):
     """The capture for this configuration if one was made before, else None."""
-    key = _key(model, batch_size, patch_size, precision, device, compiled)
+    key = _key(model, batch_size, patch_size, precision, device, compiled, model_identity)
     entry = _cache.get(key)
     if entry is None or entry.model() is not model:
         return None
@@ -68,7 +74,7 @@ def cached(model, batch_size, patch_size, precision, device, compiled):
     return entry
 
 
-def capture(model, forward, batch_size, patch_size, precision, device, compiled):
+def capture(model, forward, batch_size, patch_size, precision, device, compiled, model_identity=None):
     """Record a graph (the caller has run one eager batch as the warm-up); None if this model or
     build cannot be captured, after a warning, so inference goes on eagerly."""
     try:
@@ -76,16 +82,16 @@ def capture(model, forward, batch_size, patch_size, precision, device, compiled)
     except RuntimeError as exc:
         warnings.warn(f"msecnet: CUDA graph capture failed, running the forward eagerly ({exc})", RuntimeWarning)
         return None
-    _cache[_key(model, batch_size, patch_size, precision, device, compiled)] = entry
+    _cache[_key(model, batch_size, patch_size, precision, device, compiled, model_identity)] = entry
     while len(_cache) > _CACHE_SIZE:
         _cache.popitem(last=False)
     return entry
 
 
-def asked_before(model, batch_size, patch_size, precision, device, compiled):
+def asked_before(model, batch_size, patch_size, precision, device, compiled, model_identity=None):
     """Whether a graph of this configuration was asked for before (by an earlier call of this);
     notes the request. Remembers the last _ASKED_SIZE configurations."""
-    key = _key(model, batch_size, patch_size, precision, device, compiled)
+    key = _key(model, batch_size, patch_size, precision, device, compiled, model_identity)
     seen = key in _asked
     _asked[key] = True
     _asked.move_to_end(key)
