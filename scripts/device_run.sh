@@ -130,12 +130,13 @@ bench_inference_in() {
 step_bench-infer() {
   bench_inference_in "$PWD" "bench_inference${INFER_TAG:-}" --profile "$LOGS/profile_inference${INFER_TAG:-}.txt"
 }
-# The same benchmark on a copy of the tree with the files under .carry/baseline/ (repository paths)
-# in place of the working tree's: an A/B of a Python change in one call, on one machine.
+# The same benchmark on a copy of the tree with the files under BASELINE (default .carry/baseline/,
+# repository paths) in place of the working tree's: an A/B of a Python change in one call, on one
+# machine. Results in bench_inference_NAME.json, NAME the folder's name.
 step_bench-infer-baseline() {
-  local base=/tmp/msecnet_baseline
-  rm -rf "$base" && mkdir -p "$base" && cp -r msecnet benchmarks "$base"/ && cp -r .carry/baseline/. "$base"/
-  bench_inference_in "$base" bench_inference_baseline
+  local overlay=${BASELINE:-.carry/baseline} base=/tmp/msecnet_baseline
+  rm -rf "$base" && mkdir -p "$base" && cp -r msecnet benchmarks "$base"/ && cp -r "$overlay"/. "$base"/
+  bench_inference_in "$base" "bench_inference_$(basename "$overlay")"
 }
 # Ten million points end to end (a generated torus): time per stage and bounded memory.
 step_infer-10m() {
