@@ -91,11 +91,12 @@ inline void check_neighbourhoods(const at::Tensor& u, const at::Tensor& idx) {
 }
 
 // edge_relu_mean's per-channel counts of larger neighbours, kept for its backward (so the backward
-// need not gather the forward's neighbours again): uint8, zeroed, (0, C) when not asked for.
+// need not gather the forward's neighbours again): uint8, (0, C) when not asked for. Uninitialised:
+// the forward kernels write every row, as they write out.
 inline at::Tensor larger_counts(const at::Tensor& u, const at::Tensor& idx, bool count_larger) {
   MSECNET_CHECK(!count_larger || idx.size(1) <= 255, "edge_relu_mean counts larger neighbours in uint8 for its "
                 "backward, so count_larger needs k <= 255, got k = ", idx.size(1));
-  return at::zeros({count_larger ? u.size(0) : 0, u.size(1)}, u.options().dtype(at::kByte));
+  return at::empty({count_larger ? u.size(0) : 0, u.size(1)}, u.options().dtype(at::kByte));
 }
 
 inline void check_larger(const at::Tensor& larger, const at::Tensor& u) {
