@@ -8,19 +8,21 @@
 #include <algorithm>
 #include <vector>
 
+#include "common.h"
+
 namespace msecnet {
 namespace {
 
 at::Tensor cover_replay_cpu(const at::Tensor& potential, const at::Tensor& rows, const at::Tensor& bound,
                             const at::Tensor& among) {
   for (const at::Tensor* t : {&potential, &rows, &bound, &among}) {
-    TORCH_CHECK(t->device().is_cpu(), "cover_replay runs on the host: pass CPU tensors");
-    TORCH_CHECK(t->scalar_type() == at::kLong, "cover_replay takes int64 tensors, got ", t->scalar_type());
+    MSECNET_CHECK(t->device().is_cpu(), "cover_replay runs on the host: pass CPU tensors");
+    MSECNET_CHECK(t->scalar_type() == at::kLong, "cover_replay takes int64 tensors, got ", t->scalar_type());
   }
   const int64_t m = potential.numel();
-  TORCH_CHECK(potential.dim() == 1 && rows.dim() == 1 && rows.numel() == m, "potential and rows must be (m,)");
-  TORCH_CHECK(among.dim() == 2 && among.size(0) == m && among.size(1) == m, "among must be (m, m)");
-  TORCH_CHECK(bound.numel() == 2, "bound must be (potential, row) of the first non-candidate, or (-1, -1)");
+  MSECNET_CHECK(potential.dim() == 1 && rows.dim() == 1 && rows.numel() == m, "potential and rows must be (m,)");
+  MSECNET_CHECK(among.dim() == 2 && among.size(0) == m && among.size(1) == m, "among must be (m, m)");
+  MSECNET_CHECK(bound.numel() == 2, "bound must be (potential, row) of the first non-candidate, or (-1, -1)");
   const at::Tensor a = among.contiguous(), r = rows.contiguous(), b = bound.contiguous();
   const int64_t* A = a.const_data_ptr<int64_t>();
   const int64_t* R = r.const_data_ptr<int64_t>();
