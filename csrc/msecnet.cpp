@@ -41,14 +41,17 @@ TORCH_LIBRARY(msecnet, m) {
   // out[i] = max over valid j of x[idx[i, j]] (0 when none), plus the argmax row (-1 when none).
   m.def("gather_max(Tensor x, Tensor idx) -> (Tensor, Tensor)");
   // Hoisted first layer of a PN-conv: out[i, j] = g[idx[i, j]] + offset[i, j] @ weight.T
-  // (g = W_f x computed once per point; weight = W_o, (C, 3)). Returns (m, k, C).
-  m.def("gather_offset_linear(Tensor g, Tensor idx, Tensor offset, Tensor weight) -> Tensor");
+  // (g = W_f x computed once per point; weight = W_o, (C, 3)), through relu when `relu` (the
+  // eval-mode layer, whose BatchNorm is folded in: one pass over the (m, k, C) rows less). Returns (m, k, C).
+  m.def("gather_offset_linear(Tensor g, Tensor idx, Tensor offset, Tensor weight, bool relu=False) -> Tensor");
 
-  // ---- the host step of the full-cloud patch cover (csrc/cpu/cover.cpp) ----
+  // ---- the replay step of the full-cloud patch cover (csrc/{cpu,cuda}/cover*) ----
   // Picks candidate slots in the reference cover's order: the smallest (potential, row) each step,
   // adding among[pick] (m, m) to the potentials, while it beats bound = (potential, row) of the first
-  // non-candidate ((-1, -1): no bound, at most m picks). int64 CPU tensors; returns the slots.
-  m.def("cover_replay(Tensor potential, Tensor rows, Tensor bound, Tensor among) -> Tensor");
+  // non-candidate ((-1, -1): no bound, at most m picks). int64 tensors on one device. Returns
+  // (picks (m,): the slots in order, -1 after the last; count (1,): how many), fixed shapes, so
+  // that on CUDA nothing waits for the device.
+  m.def("cover_replay(Tensor potential, Tensor rows, Tensor bound, Tensor among) -> (Tensor, Tensor)");
 
   // ---- backward passes (deterministic: no floating-point atomics) ----
   m.def("interpolate_backward(Tensor grad_out, Tensor feat, Tensor idx, Tensor weight) -> (Tensor, Tensor)");

@@ -76,23 +76,29 @@ def test_batched_cover_equals_sequential_definition(shape, seed, device):
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
-def test_cover_replay_kernel_equals_its_reference(seed):
+def test_cover_replay_kernel_equals_its_reference(seed, device):
     from msecnet.inference.cover import replay_reference
     gen = torch.Generator().manual_seed(seed)
-    for m in (0, 1, 2, 37, 300):
+    for m in (0, 1, 2, 37, 300, 1500):  # 1500: more candidates than the CUDA block has threads
         potential = torch.randint(0, 6, (m,), generator=gen)  # few values: many ties on potential
         rows = torch.randperm(10 * m + 1, generator=gen)[:m]
-        among = torch.randint(0, 4, (m, m), generator=gen) * torch.randint(0, 2, (m, m), generator=gen)
+        table = torch.randint(0, 4, (m, m + 1), generator=gen) * torch.randint(0, 2, (m, m + 1), generator=gen)
+        among = table[:, :m]  # a slice of a wider table, as patch_cover passes it
         among.diagonal().fill_(5)  # a centre's own increment (the reference gives it exactly 1)
         for bound in (torch.tensor([-1, -1]), torch.tensor([4, int(rows.max()) // 2 if m else 0])):
-            expected = replay_reference(potential, rows, bound, among)
-            picks = ops._lib.ops().cover_replay(potential, rows, bound, among)
-            assert picks.dtype == torch.int64 and torch.equal(picks, expected), (m, bound)
-    torch.library.opcheck(torch.ops.msecnet.cover_replay.default, (potential, rows, bound, among))
+            expected, expected_count = replay_reference(potential, rows, bound, among)
+            args = [t.to(device) for t in (potential, rows, bound, among)]
+            picks, count = ops._lib.ops().cover_replay(*args)
+            assert picks.dtype == count.dtype == torch.int64 and picks.device == args[0].device
+            assert torch.equal(picks.cpu(), expected) and torch.equal(count.cpu(), expected_count), (m, bound)
+    torch.library.opcheck(torch.ops.msecnet.cover_replay.default, tuple(args))
     with pytest.raises(RuntimeError, match="int64"):
-        ops._lib.ops().cover_replay(potential.int(), rows, bound, among)
+        ops._lib.ops().cover_replay(args[0].int(), *args[1:])
     with pytest.raises(RuntimeError, match="among must be"):
-        ops._lib.ops().cover_replay(potential, rows, bound, among[:-1])
+        ops._lib.ops().cover_replay(*args[:3], args[3][:-1])
+    if args[0].is_cuda:
+        with pytest.raises(RuntimeError, match="share one device"):
+            ops._lib.ops().cover_replay(*args[:3], args[3].cpu())
 
 
 def test_cover_with_more_duplicates_than_a_patch():
@@ -244,6 +250,25 @@ def test_cuda_graph_replays_equal_the_eager_forward(model, cloud, precision):
         # batch; the merge's sign alignment magnifies that rounding on this random-weight model
         # (measured on an H100: at most 0.034 degrees in fp32)
         assert np.median(err) < 1e-3 and err.max() < (0.1 if precision == "fp32" else 0.5), (np.median(err), err.max())
+    graphs.clear_cache()
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+def test_cuda_graphs_see_weights_changed_in_place(model, cloud):
+    """The graphs read the layers' kept eval-mode weights, so a change in place must give a new capture."""
+    from msecnet.inference import graphs
+    if not ops.has_cuda_kernels():
+        pytest.skip("this build of msecnet has no CUDA kernels")
+    graphs.clear_cache()
+    net = copy.deepcopy(model).cuda()
+    run = dict(model=net, device="cuda", patch_size=PATCH, batch_size=16, seed=3)
+    before = estimate_normals(cloud, cuda_graphs=True, **run)
+    with torch.no_grad():
+        net.fusion.phi.linear.weight.mul_(-2.0)
+    recorded = estimate_normals(cloud, cuda_graphs=True, **run)
+    eager = estimate_normals(cloud, cuda_graphs=False, **run)
+    err = lambda a, b: np.degrees(np.arccos(np.clip(np.abs((a * b).sum(1)), 0, 1)))
+    assert np.median(err(recorded, eager)) < 1e-3 and np.median(err(before, eager)) > 0.1
     graphs.clear_cache()
 
 

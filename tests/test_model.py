@@ -134,7 +134,11 @@ def test_hoisted_pnconv_equals_the_plain_layer(c_in, mode, chunk_values, monkeyp
     if mode == "eval":
         conv(x, nb)  # one training pass moves the BatchNorms' running statistics off their init
         conv.eval()
-    torch.testing.assert_close(conv(x, nb), _plain_pnconv(conv, x, nb))
+    expected = _plain_pnconv(conv, x, nb)
+    torch.testing.assert_close(conv(x, nb), expected)
+    if mode == "eval":  # without autograd: kept folded weights, ReLUs fused into the products
+        with torch.no_grad():
+            torch.testing.assert_close(conv(x, nb), expected)
 
 
 def test_pnconv_gradients_equal_the_plain_layer_with_duplicate_points():
@@ -201,6 +205,31 @@ def test_eval_mode_is_deterministic():
     xyz = _patches(3, 36, seed=6)
     with torch.no_grad():
         assert torch.equal(model(xyz), model(xyz))
+
+
+def test_kept_eval_weights_follow_changes_of_the_parameters():
+    """Eval mode without autograd keeps each layer's folded weights; changing a parameter or a
+    running statistic in place, or loading a state dict, must be seen by the next forward."""
+    torch.manual_seed(7)
+    model = MSECNet(256)
+    xyz = _patches(2, 36, seed=7)
+    model(xyz)  # a training pass: running statistics off their init
+    model.eval()
+    with torch.no_grad():
+        first = model(xyz)
+        assert "_eval_weights" in vars(model.fusion.phi) and "_eval_weights" in vars(model.encoder.first.conv)
+        with torch.enable_grad():  # the uncached path (autograd on): the same function
+            torch.testing.assert_close(model(xyz), first)
+        model.fusion.phi.linear.weight.mul_(0.5)
+        model.encoder.first.conv.bn2.running_var.add_(1.0)
+        changed = model(xyz)
+        assert not torch.allclose(changed, first)
+        fresh = MSECNet(256).eval()
+        fresh.load_state_dict(model.state_dict())
+        torch.testing.assert_close(changed, fresh(xyz))
+        other = MSECNet(256).eval()
+        model.load_state_dict(other.state_dict())  # copied in place: same storage, new versions
+        torch.testing.assert_close(model(xyz), other(xyz))
 
 
 def test_loss_equals_a_direct_numpy_computation():

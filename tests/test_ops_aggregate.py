@@ -61,10 +61,20 @@ def _gol_inputs(n, m, C, k, dtype, device):
             torch.randn(m, k, 3, dtype=dtype, device=device), torch.randn(C, 3, dtype=dtype, device=device))
 
 
+def gather_offset_linear_relu(g, idx, offset, weight):
+    return mops.gather_offset_linear(g, idx, offset, weight, relu=True)
+
+
+def gather_offset_linear_relu_reference(g, idx, offset, weight):
+    return mops.gather_offset_linear_reference(g, idx, offset, weight, relu=True)
+
+
 OPS = {
     "edge_relu_mean": (mops.edge_relu_mean, mops.edge_relu_mean_reference, _edge_inputs, (0,)),
     "gather_max": (gather_max_values, mops.gather_max_reference, _max_inputs, (0,)),
     "gather_offset_linear": (mops.gather_offset_linear, mops.gather_offset_linear_reference, _gol_inputs, (0, 2, 3)),
+    "gather_offset_linear_relu": (gather_offset_linear_relu, gather_offset_linear_relu_reference, _gol_inputs,
+                                  (0, 2, 3)),
 }
 
 
@@ -189,6 +199,7 @@ def test_opcheck(device, seed):
         (torch.ops.msecnet.gather_max_backward.default, (torch.randn(8, 7, device=device), argmax, midx, 10)),
         (torch.ops.msecnet.gather_offset_linear.default, (g.requires_grad_(), gidx, off.requires_grad_(),
                                                           w.requires_grad_())),
+        (torch.ops.msecnet.gather_offset_linear.default, (g, gidx, off, w, True)),
         (torch.ops.msecnet.gather_offset_linear_backward.default,
          (torch.randn(8, 3, 7, device=device), gidx, off.detach(), w.detach(), 10)),
     ]

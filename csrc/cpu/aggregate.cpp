@@ -189,7 +189,7 @@ at::Tensor gather_max_backward_cpu(const at::Tensor& grad_out, const at::Tensor&
 }
 
 at::Tensor gather_offset_linear_cpu(const at::Tensor& g, const at::Tensor& idx, const at::Tensor& offset,
-                                    const at::Tensor& weight) {
+                                    const at::Tensor& weight, bool apply_relu) {
   check_features(g, "g");
   check_offset_linear(idx, offset, weight, g.size(1), g);
   check_index_range(idx, g.size(0));
@@ -213,6 +213,8 @@ at::Tensor gather_offset_linear_cpu(const at::Tensor& g, const at::Tensor& idx, 
         const scalar_t* gr = Gf + r * C;
         const scalar_t o0 = Of[s * 3], o1 = Of[s * 3 + 1], o2 = Of[s * 3 + 2];
         for (int64_t c = 0; c < C; ++c) o[c] = gr[c] + (o0 * W[c] + o1 * W[C + c] + o2 * W[2 * C + c]);
+        if (apply_relu)
+          for (int64_t c = 0; c < C; ++c) o[c] = relu(o[c]);
       }
     });
   });

@@ -153,11 +153,12 @@ __global__ void __launch_bounds__(kThreads) gather_max_backward_kernel(
   }
 }
 
-// out[s] = g[idx[s]] + offset[s] @ weight.T, zero rows on empty slots. wt is weight.T (3, C).
+// out[s] = g[idx[s]] + offset[s] @ weight.T (through relu with apply_relu), zero rows on empty slots.
+// wt is weight.T (3, C).
 template <typename T, int VEC>
 __global__ void __launch_bounds__(kThreads) gather_offset_linear_kernel(
     const T* __restrict__ g, const int64_t* __restrict__ idx, const T* __restrict__ offset, const T* __restrict__ wt,
-    T* __restrict__ out, int64_t slots, int64_t n, int64_t packs) {
+    T* __restrict__ out, int64_t slots, int64_t n, int64_t packs, bool apply_relu) {
   using acc_t = at::opmath_type<T>;
   MSECNET_FOR_ROW_PACKS(s, pack, slots, packs) {
     const int64_t r = idx[s];
@@ -176,7 +177,8 @@ __global__ void __launch_bounds__(kThreads) gather_offset_linear_kernel(
       for (int e = 0; e < VEC; ++e) {
         const acc_t lin = o0 * static_cast<acc_t>(w0.v[e]) + o1 * static_cast<acc_t>(w1.v[e]) +
                           o2 * static_cast<acc_t>(w2.v[e]);
-        o.v[e] = static_cast<T>(static_cast<acc_t>(gr.v[e]) + lin);
+        const acc_t value = static_cast<acc_t>(gr.v[e]) + lin;
+        o.v[e] = static_cast<T>(apply_relu ? relu(value) : value);
       }
     }
     store_pack<T, VEC>(out + s * packs * VEC, pack, o);
@@ -361,7 +363,7 @@ at::Tensor gather_max_backward_cuda(const at::Tensor& grad_out, const at::Tensor
 }
 
 at::Tensor gather_offset_linear_cuda(const at::Tensor& g, const at::Tensor& idx, const at::Tensor& offset,
-                                     const at::Tensor& weight) {
+                                     const at::Tensor& weight, bool apply_relu) {
   check_features(g, "g");
   check_offset_linear(idx, offset, weight, g.size(1), g);
   const c10::cuda::CUDAGuard guard(g.device());
@@ -375,7 +377,7 @@ at::Tensor gather_offset_linear_cuda(const at::Tensor& g, const at::Tensor& idx,
     scalar_t* O = out.mutable_data_ptr<scalar_t>();
     launch_rows<scalar_t>(slots, C, {Gf, W, O}, [&](auto vec, dim3 grid, dim3 block, cudaStream_t stream) {
       gather_offset_linear_kernel<scalar_t, decltype(vec)::value><<<grid, block, 0, stream>>>(
-          Gf, idx.const_data_ptr<int64_t>(), offset.const_data_ptr<scalar_t>(), W, O, slots, n, C / vec);
+          Gf, idx.const_data_ptr<int64_t>(), offset.const_data_ptr<scalar_t>(), W, O, slots, n, C / vec, apply_relu);
     });
   });
   return out;

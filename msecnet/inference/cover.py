@@ -16,10 +16,10 @@ non-candidate has a larger key than b, and keys only grow, so as long as the sma
 (after the increments of the centres picked so far) is below b's key, that candidate is the
 reference's next argmin. The pass therefore replays the reference's steps on the m candidates alone:
 one batched kNN gives every candidate's patch, an m x m table holds what each candidate adds to the
-others, and the replay (a few hundred integer steps on the host, `replay`) picks centres until the next one
-would not beat b. It stops early where the reference stops, at the first centre after which every
-point is covered. Two host syncs per pass (the kNN adds none); 3 passes for 100 000 points with the
-default candidate counts.
+others, and the replay (a few hundred integer steps, `replay`, on the points' device) picks centres
+until the next one would not beat b. It stops early where the reference stops, at the first centre
+after which every point is covered. One host sync per pass (how many picks, and where the cover is
+complete); 3 passes for 100 000 points with the default candidate counts.
 """
 import torch
 
@@ -115,16 +115,16 @@ def patch_cover(points, patch_size=PATCH_SIZE, seed=0, first_candidates=512, max
             bound = torch.stack([potential[order[m]], order[m]])
         else:
             bound = torch.full((2,), -1, dtype=torch.int64, device=device)
-        packed = torch.cat([among.reshape(-1), potential[cand], cand, bound]).cpu()  # the pass's first sync
-        table, cand_potential, cand_rows, bound = packed.split([m * m, m, m, 2])
-        picks = replay(cand_potential, cand_rows, bound, table.view(m, m)).to(device)
+        picks, count = replay(potential[cand], cand, bound, among)  # picks: m slots, -1 after `count`
         # the reference stops as soon as every point is covered: cut the picks there
-        rank = torch.arange(picks.numel(), device=device)
-        first_cover = torch.full((n,), torch.iinfo(torch.int64).max, dtype=torch.int64, device=device)
-        first_cover.scatter_reduce_(0, idx[picks].reshape(-1), rank.repeat_interleave(patch_size), "amin")
-        last_needed = int(torch.where(covered, -1, first_cover).max())  # the pass's second sync
-        done = last_needed < picks.numel()
-        picks = picks[:last_needed + 1] if done else picks
+        never = torch.iinfo(torch.int64).max
+        rank = torch.where(picks >= 0, torch.arange(m, device=device), never)
+        first_cover = torch.full((n,), never, dtype=torch.int64, device=device)
+        first_cover.scatter_reduce_(0, idx[picks.clamp_min(0)].reshape(-1), rank.repeat_interleave(patch_size), "amin")
+        last_needed = torch.where(covered, -1, first_cover).max()
+        count, last_needed = torch.stack([count[0], last_needed]).tolist()  # the pass's one sync
+        done = last_needed < count
+        picks = picks[:last_needed + 1] if done else picks[:count]
         covered[idx[picks].reshape(-1)] = True
         potential.index_add_(0, idx[picks, :inner].reshape(-1), increments[picks].reshape(-1))
         chosen.append(cand[picks])
@@ -134,12 +134,13 @@ def patch_cover(points, patch_size=PATCH_SIZE, seed=0, first_candidates=512, max
 
 
 def replay(potential, rows, bound, among):
-    """Run the reference's steps on the candidates alone (int64 CPU tensors): each step picks the
-    candidate with the smallest (potential, row) and adds its increments `among[pick]` to the others;
-    a pick is certain only while it beats `bound` = (potential, row) of the first point that is not a
-    candidate (every non-candidate has a larger key, and keys only grow; (-1, -1): no bound). Returns
-    the picked candidate slots in order, int64. The compiled op (csrc/cpu/cover.cpp) or, on the
-    reference backend, `replay_reference`."""
+    """Run the reference's steps on the candidates alone (int64 tensors of one device): each step
+    picks the candidate with the smallest (potential, row) and adds its increments `among[pick]` to
+    the others; a pick is certain only while it beats `bound` = (potential, row) of the first point
+    that is not a candidate (every non-candidate has a larger key, and keys only grow; (-1, -1): no
+    bound). Returns (picks, count): the m candidate slots' picks in order, -1 after the first `count`,
+    and count (1,). The compiled op (csrc/cpu/cover.cpp, csrc/cuda/cover.cu) or, on the reference
+    backend, `replay_reference`."""
     if not _backend.native():
         return replay_reference(potential, rows, bound, among)
     return ops().cover_replay(potential, rows, bound, among)
@@ -147,13 +148,13 @@ def replay(potential, rows, bound, among):
 
 @register_fake("cover_replay")
 def _replay_fake(potential, rows, bound, among):
-    picks = torch.library.get_ctx().new_dynamic_size()  # how many: data-dependent (at most m)
-    return potential.new_empty(picks)
+    return potential.new_empty(potential.shape), potential.new_empty((1,))
 
 
 def replay_reference(potential, rows, bound, among):
-    """`replay` in numpy, one step at a time."""
-    potential, rows, among = potential.numpy().copy(), rows.numpy(), among.numpy()
+    """`replay` in numpy on the host, one step at a time."""
+    device = potential.device
+    potential, rows, among = potential.cpu().numpy().copy(), rows.cpu().numpy(), among.cpu().numpy()
     bound_potential, bound_row = (int(v) for v in bound)
     picks = []
     while len(picks) < len(rows):  # bounds the loop when every point is a candidate (no bound)
@@ -164,4 +165,6 @@ def replay_reference(potential, rows, bound, among):
             break
         picks.append(j)
         potential += among[j]
-    return torch.tensor(picks, dtype=torch.int64)
+    padded = torch.full((len(rows),), -1, dtype=torch.int64)
+    padded[:len(picks)] = torch.tensor(picks, dtype=torch.int64)
+    return padded.to(device), torch.tensor([len(picks)], device=device)

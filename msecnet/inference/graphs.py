@@ -9,8 +9,9 @@ alone; a last batch size seen again replays a smaller graph (a multiple of a qua
 rather than a full one. The results equal the eager ones up to rounding, not bit for bit (cuBLAS may pick other
 kernels inside a capture and for the padded batch), and replays are deterministic. It needs ops
 that never wait for the device, which is why the model's neighbourhoods use `knn_batched`. The
-graph reads the parameters where they live, so weights changed in place are seen; a model moved
-or re-created gets a new capture (the cache keys on parameter addresses).
+graph reads the eval-mode weights the layers keep (BatchNorms folded in, `layers.eval_weights`), so
+the cache keys on where the parameters and buffers live and on their version counters: weights
+changed in place, a model moved or re-created all get a new capture.
 """
 import warnings
 import weakref
@@ -54,10 +55,11 @@ def pad(xyz, size):
 
 
 def identity(model):
-    """What a capture of `model` depends on: the model object and where its parameters and buffers
-    live (a few hundred tensors: callers that ask several times in a row pass it in)."""
-    tensors = [t.data_ptr() for t in model.parameters()] + [t.data_ptr() for t in model.buffers()]
-    return id(model), tuple(tensors)
+    """What a capture of `model` depends on: the model object, where its parameters and buffers live
+    and their version counters (a few hundred tensors: callers that ask several times in a row pass
+    it in)."""
+    tensors = [*model.parameters(), *model.buffers()]
+    return id(model), tuple((t.data_ptr(), t._version) for t in tensors)
 
 
 def _key(model, batch_size, patch_size, precision, device, compiled, model_identity):

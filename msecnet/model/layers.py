@@ -79,6 +79,52 @@ def fold_batchnorm(weight, bias, bn):
     return weight * scale.unsqueeze(1), (bias - bn.running_mean) * scale + bn.bias
 
 
+def compute_dtype(x):
+    """The dtype products on x run in: autocast's where it is on, else x's own."""
+    if torch.is_autocast_enabled(x.device.type):
+        return torch.get_autocast_dtype(x.device.type)
+    return x.dtype
+
+
+def eval_weights(owner, dtype, make):
+    """make(): the eval-mode weights of module `owner` (BatchNorms folded in), returned cast to dtype.
+    Without autograd they are kept on the module while its parameters and buffers are unchanged (same
+    storage, same version counter), so a forward does not fold and cast them again: ~8 small kernels
+    a layer, ~300 a batch of patches. With autograd they are made every time, so gradients reach the
+    parameters."""
+    sources = list(owner.parameters()) + list(owner.buffers())
+    if torch.is_grad_enabled() or torch.compiler.is_compiling() or any(t.is_inference() for t in sources):
+        return tuple(t.to(dtype) for t in make())
+    key = (dtype, tuple((t.data_ptr(), t._version) for t in sources))
+    kept = owner.__dict__.get("_eval_weights")
+    if kept is not None and kept[0] == key:
+        return kept[1]
+    weights = tuple(t.to(dtype).contiguous() for t in make())
+    # Made inside a CUDA graph capture, they would hold values only during replays: not kept.
+    if not (sources[0].is_cuda and torch.cuda.is_current_stream_capturing()):
+        owner.__dict__["_eval_weights"] = (key, weights)
+    return weights
+
+
+def linear_relu(x, weight, bias):
+    """relu(x @ weight.T + bias) for x (n, C_in) in weight's dtype, with the bias and relu applied by
+    the matrix product's epilogue on CUDA (cuBLASLt) rather than by a pass of their own (that fused
+    product has no derivative: with autograd on, the two steps)."""
+    x = x.to(weight.dtype)
+    if torch.is_grad_enabled():
+        return F.relu(F.linear(x, weight, bias))
+    return torch._addmm_activation(bias, x, weight.t())
+
+
+def lbr_eval(owner, x, linear, bn, negative_slope=0.0):
+    """Linear -> BatchNorm1d (running statistics) -> ReLU / LeakyReLU on rows x, the BatchNorm folded
+    into the Linear (weights kept on `owner`, see `eval_weights`)."""
+    weight, bias = eval_weights(owner, compute_dtype(x), lambda: fold_batchnorm(linear.weight, linear.bias, bn))
+    if negative_slope:
+        return F.leaky_relu(F.linear(x.to(weight.dtype), weight, bias), negative_slope, inplace=True)
+    return linear_relu(x, weight, bias)
+
+
 class LBR(nn.Module):
     """Linear -> BatchNorm1d -> ReLU (leaky when negative_slope > 0) on (..., C) features, the
     BatchNorm taken over all leading entries."""
@@ -92,10 +138,9 @@ class LBR(nn.Module):
     def forward(self, x):
         lead = x.shape[:-1]
         x = x.reshape(-1, x.shape[-1])
-        if self.training:
-            y = self.bn(self.linear(x))
-        else:
-            y = F.linear(x, *fold_batchnorm(self.linear.weight, self.linear.bias, self.bn))
+        if not self.training:
+            return lbr_eval(self, x, self.linear, self.bn, self.negative_slope).view(*lead, -1)
+        y = self.bn(self.linear(x))
         y = F.leaky_relu(y, self.negative_slope, inplace=True) if self.negative_slope else F.relu(y, inplace=True)
         return y.view(*lead, -1)
 
@@ -116,34 +161,41 @@ class PNConv(nn.Module):
 
     def forward(self, x, nb):
         """x: (n, c_in) rows that nb.idx points into, or None for the offsets-only first layer."""
-        weight, bias = self.first.weight, self.first.bias
-        second = None  # the eval-mode second layer, folded with its BatchNorm
-        if not self.training:
-            weight, bias = fold_batchnorm(weight, bias, self.bn1)
-            second = fold_batchnorm(self.second.weight, self.second.bias, self.bn2)
-        g = None if x is None else F.linear(x, weight[:, 3:], bias)  # the hoisted product, once per point
-        step = max(1, _CPU_CHUNK_VALUES // max(1, nb.idx.shape[1] * weight.shape[0]))
+        if self.training:
+            w_offset, w_feature, bias = self.first.weight[:, :3], self.first.weight[:, 3:], self.first.bias
+            second = None
+        else:  # both layers folded with their BatchNorms, in the dtype the products run in
+            like = nb.offset if x is None else x
+            w_offset, w_feature, bias, *second = eval_weights(self, compute_dtype(like), self._folded)
+        g = None if x is None else F.linear(x, w_feature, bias)  # the hoisted product, once per point
+        step = max(1, _CPU_CHUNK_VALUES // max(1, nb.idx.shape[1] * bias.shape[0]))
         if self.training or nb.idx.device.type != "cpu" or nb.idx.shape[0] <= step:
-            return self._pool(g, nb, weight, bias, second)
+            return self._pool(g, nb, w_offset, bias, second)
         # On the CPU the (m, k, c) rows of a whole batch are ~1 GB at the MSEC stream's width: made
         # and reduced a few hundred centres at a time they stay in cache (several times faster).
-        return torch.cat([self._pool(g, Neighbourhood(nb.idx[i:i + step], nb.offset[i:i + step]), weight, bias, second)
+        return torch.cat([self._pool(g, Neighbourhood(nb.idx[i:i + step], nb.offset[i:i + step]), w_offset, bias, second)
                           for i in range(0, nb.idx.shape[0], step)])
 
-    def _pool(self, g, nb, weight, bias, second):
+    def _folded(self):
+        weight, bias = fold_batchnorm(self.first.weight, self.first.bias, self.bn1)
+        return (weight[:, :3], weight[:, 3:], bias, *fold_batchnorm(self.second.weight, self.second.bias, self.bn2))
+
+    def _pool(self, g, nb, w_offset, bias, second):
         """max_j of the two layers, given g = W_f x + b per point (None for the offsets-only layer)
-        and `second` = the folded eval-mode second layer (None in training)."""
-        w_offset = weight[:, :3]
+        and `second` = the folded eval-mode second layer (None in training). In eval mode the first
+        layer's ReLU is applied where its rows are made (its BatchNorm is folded in)."""
+        m, k = nb.idx.shape
         if g is None:
-            h = F.linear(nb.offset, w_offset, bias)
+            rows = nb.offset.reshape(m * k, 3)
+            h = F.linear(rows, w_offset, bias) if second is None else linear_relu(rows, w_offset, bias)
         else:
-            h = ops.gather_offset_linear(g, nb.idx, nb.offset.to(g.dtype), w_offset.to(g.dtype))
-        m, k, c = h.shape
+            h = ops.gather_offset_linear(g, nb.idx, nb.offset.to(g.dtype), w_offset.to(g.dtype), relu=second is not None)
+        c = bias.shape[0]
         h = h.reshape(m * k, c)
         if second is None:
             h = self.bn2(self.second(F.relu(self.bn1(h), inplace=True)))
         else:
-            h = F.linear(F.relu(h, inplace=True), *second)
+            h = F.linear(h.to(second[0].dtype), *second)
         # max_j relu(h_j) = relu(max_j h_j): the last ReLU runs on k times fewer values.
         return F.relu(max_over(h.view(m, k, c), 1))
 

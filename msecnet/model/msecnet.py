@@ -13,12 +13,13 @@ import dataclasses
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from msecnet import ops
 from .layers import (LBR, AdaptiveLaplacian, Downsample, EdgeConditioning, EdgeConv,
                      MultiScaleFusion, PNConv, RawLaplacian, ResidualBlock, Upsample,
-                     feature_knn_rows, interpolation, knn_rows, max_over, neighbourhood)
+                     feature_knn_rows, interpolation, knn_rows, lbr_eval, max_over, neighbourhood)
 
 ENCODER_CHANNELS = (64, 128, 256, 512)  # f^1..f^4 of the PointNet++-style backbone
 DGCNN_CHANNELS = (64, 64, 128, 256)     # the 4 EdgeConv outputs of the DGCNN backbone
@@ -254,7 +255,13 @@ class MSECNet(nn.Module):
         if self.fusion is not None:
             f_ms = self.fusion(torch.cat([s.to(scales[0].dtype) for s in scales], dim=1), msec_nb)
             fb = self.conditioning(fb, self.laplacian(f_ms, msec_nb.idx))
-        return self.head(fb).view(batch, n, 3)
+        return self._head(fb).view(batch, n, 3)
+
+    def _head(self, fb):
+        if self.training:
+            return self.head(fb)
+        linear, bn, _, _, out = self.head  # eval: Linear+BN folded, ReLU in the product, no dropout
+        return F.linear(lbr_eval(self.head, fb, linear, bn), out.weight, out.bias)
 
     def _backbone(self, xyz):
         """f^b (None without a decoder), the stream's S scales at the dense points and the

@@ -2,9 +2,10 @@
 
 - `edge_relu_mean(u, idx)`: the adaptive Laplacian, mean over valid neighbours of relu(u_j - u_i).
 - `gather_max(x, idx)`: max over neighbours of x_j (downsampling blocks), 0 where none is valid.
-- `gather_offset_linear(g, idx, offset, weight)`: the first layer of a PN-conv with its linear map
-  hoisted to one per-point product: W [o_ij; x_j] = W_o o_ij + (W_f x)_j = offset @ W_o.T + g[idx].
-  Invalid slots (idx -1) give zero rows.
+- `gather_offset_linear(g, idx, offset, weight, relu=False)`: the first layer of a PN-conv with its
+  linear map hoisted to one per-point product: W [o_ij; x_j] = W_o o_ij + (W_f x)_j = offset @ W_o.T +
+  g[idx], through relu when asked (the eval-mode layer, BatchNorm folded in). Invalid slots (idx -1)
+  give zero rows.
 idx rows are neighbourhoods (int64 rows of the input, -1 = none). Backward passes are
 deterministic (no floating-point atomics).
 """
@@ -34,9 +35,10 @@ def gather_max_reference(x, idx):
     return torch.where(valid.any(1), out, torch.zeros_like(out))
 
 
-def gather_offset_linear_reference(g, idx, offset, weight):
+def gather_offset_linear_reference(g, idx, offset, weight, relu=False):
     nb, valid = _gather(g, idx)
-    return (nb + offset @ weight.t()) * valid
+    out = (nb + offset @ weight.t()) * valid
+    return torch.relu(out) if relu else out
 
 
 def _check_rows(name, x, idx, rows_match=False):
@@ -71,15 +73,16 @@ def gather_max(x, idx):
     return ops().gather_max(x.contiguous(), idx.contiguous())[0]
 
 
-def gather_offset_linear(g, idx, offset, weight):
+def gather_offset_linear(g, idx, offset, weight, relu=False):
     _check_rows("g", g, idx)
     if offset.shape != (*idx.shape, 3) or weight.shape != (g.shape[1], 3):
         raise ValueError(f"offset must be (m, k, 3) and weight (C, 3); got {tuple(offset.shape)}, {tuple(weight.shape)}")
     if not (offset.dtype == weight.dtype == g.dtype):
         raise TypeError(f"g, offset and weight must share a dtype; got {g.dtype}, {offset.dtype}, {weight.dtype}")
     if not _backend.native():
-        return gather_offset_linear_reference(g, idx, offset, weight)
-    return ops().gather_offset_linear(g.contiguous(), idx.contiguous(), offset.contiguous(), weight.contiguous())
+        return gather_offset_linear_reference(g, idx, offset, weight, relu)
+    return ops().gather_offset_linear(g.contiguous(), idx.contiguous(), offset.contiguous(), weight.contiguous(),
+                                      bool(relu))
 
 
 # ---- fake kernels (shapes only), for torch.compile ----
@@ -105,7 +108,7 @@ def _gather_max_backward_fake(grad_out, argmax, idx, num_rows):
 
 
 @register_fake("gather_offset_linear")
-def _gather_offset_linear_fake(g, idx, offset, weight):
+def _gather_offset_linear_fake(g, idx, offset, weight, relu=False):
     return g.new_empty((idx.shape[0], idx.shape[1], g.shape[1]))
 
 
@@ -142,16 +145,18 @@ def _max_backward(ctx, grad_out, _grad_argmax):
 
 
 def _gol_setup(ctx, inputs, output):
-    g, idx, offset, weight = inputs
-    ctx.num_rows = g.shape[0]
-    ctx.save_for_backward(idx, offset, weight)
+    g, idx, offset, weight, relu = inputs
+    ctx.num_rows, ctx.relu = g.shape[0], relu
+    ctx.save_for_backward(idx, offset, weight, output if relu else None)
 
 
 def _gol_backward(ctx, grad_out):
-    idx, offset, weight = ctx.saved_tensors
+    idx, offset, weight, out = ctx.saved_tensors
+    if ctx.relu:  # relu's backward from its output, as torch.relu's: zero where out <= 0
+        grad_out = torch.ops.aten.threshold_backward(grad_out, out, 0)
     grad_g, grad_offset, grad_weight = ops().gather_offset_linear_backward(
         grad_out.contiguous(), idx, offset, weight, ctx.num_rows)
-    return grad_g, None, grad_offset, grad_weight
+    return grad_g, None, grad_offset, grad_weight, None
 
 
 register_autograd("edge_relu_mean", _edge_backward, _edge_setup)
