@@ -53,6 +53,12 @@ TORCH_LIBRARY(msecnet, m) {
   // that on CUDA nothing waits for the device.
   m.def("cover_replay(Tensor potential, Tensor rows, Tensor bound, Tensor among) -> (Tensor, Tensor)");
 
+  // ---- the merge of full-cloud inference (csrc/{cpu,cuda}/merge*) ----
+  // pred (n, 3) float32 with each point's entries folded in entry order: for every e with rows[e] = r,
+  // pred[r] <- decay pred[r] + gain s vectors[e], s = -1 where <pred[r], vectors[e]> < 0, else +1.
+  // rows (E,) int64 in [0, n), vectors (E, 3) float32. Returns the new pred.
+  m.def("merge_fold(Tensor pred, Tensor rows, Tensor vectors, float decay, float gain) -> Tensor");
+
   // ---- backward passes (deterministic: no floating-point atomics) ----
   m.def("interpolate_backward(Tensor grad_out, Tensor feat, Tensor idx, Tensor weight) -> (Tensor, Tensor)");
   // larger as edge_relu_mean(u, idx, count_larger=True) returned it.

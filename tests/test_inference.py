@@ -147,6 +147,29 @@ def test_merge_equals_sequential_definition(merge, decay, gain, seed):
     torch.testing.assert_close(merger.result(), expected, rtol=0, atol=1e-6)
 
 
+@pytest.mark.parametrize("decay,gain", [(0.9, 0.1), (1.0, 1.0)])
+def test_merge_fold_kernel_equals_its_reference_bit_for_bit(decay, gain, seed, device):
+    from msecnet.inference.merge import fold_reference
+    for n, patches, k in ((50, 40, 9), (1, 3, 1), (300, 7, 299), (20, 0, 5)):
+        idx = torch.stack([torch.randperm(n)[:k] for _ in range(patches)]) if patches else torch.zeros(0, k).long()
+        pred = torch.randn(n, 3) * (torch.rand(n, 1) < 0.5)  # some points start at zero: the first keeps its sign
+        args = (pred.to(device), idx.reshape(-1).to(device), torch.randn(idx.numel(), 3, device=device))
+        out = ops._lib.ops().merge_fold(*args, decay, gain)
+        assert out.device == args[0].device and torch.equal(out, fold_reference(*args, decay, gain)), (n, patches, k)
+        assert not torch.equal(out, args[0]) or patches == 0  # a new tensor; pred itself is left alone
+        if patches == 40:
+            torch.library.opcheck(torch.ops.msecnet.merge_fold.default, (*args, decay, gain))
+    pred, rows, vectors = torch.zeros(4, 3, device=device), torch.tensor([0, 3, 3], device=device), torch.ones(3, 3,
+                                                                                                           device=device)
+    with pytest.raises(RuntimeError, match="pred must be a contiguous"):
+        ops._lib.ops().merge_fold(pred.double(), rows, vectors, decay, gain)
+    with pytest.raises(RuntimeError, match="a row per entry of rows"):
+        ops._lib.ops().merge_fold(pred, rows, vectors[:-1], decay, gain)
+    if device.type == "cpu":  # on CUDA the rows are the caller's contract (the cover's own rows)
+        with pytest.raises(RuntimeError, match="rows holds indices"):
+            ops._lib.ops().merge_fold(pred, rows + 2, vectors, decay, gain)
+
+
 def test_merge_refuses_points_without_prediction():
     merger = NormalMerger(5, "cpu")
     merger.update(torch.tensor([[0, 1, 2]]), torch.randn(1, 3, 3))
