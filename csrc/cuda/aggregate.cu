@@ -52,12 +52,12 @@ __global__ void __launch_bounds__(kThreads) edge_relu_mean_kernel(
 }
 
 // grad_u[r] = -larger[r] g[r]  +  sum_{slots (i, j) -> r: u[r] > u[i]} g[i],  g[i] = grad_out[i] / count[i];
-// the sum runs over the inverse map in a fixed order.
+// the sum runs over the inverse map in a fixed order (source[p]: the row i of its p-th slot).
 template <typename T, int VEC>
 __global__ void __launch_bounds__(kThreads) edge_relu_mean_backward_kernel(
     const T* __restrict__ grad_out, const T* __restrict__ u, const uint8_t* __restrict__ larger,
-    const int64_t* __restrict__ counts, const int64_t* __restrict__ order, const int64_t* __restrict__ row_ptr,
-    T* __restrict__ grad_u, int64_t n, int64_t k, int64_t packs) {
+    const int64_t* __restrict__ counts, const int64_t* __restrict__ source, const int64_t* __restrict__ row_ptr,
+    T* __restrict__ grad_u, int64_t n, int64_t packs) {
   using acc_t = at::opmath_type<T>;
   MSECNET_FOR_ROW_PACKS(r, pack, n, packs) {
     const int64_t row = r * packs * VEC;
@@ -70,14 +70,14 @@ __global__ void __launch_bounds__(kThreads) edge_relu_mean_backward_kernel(
     for (int e = 0; e < VEC; ++e) acc[e] = -static_cast<acc_t>(gr.v[e]) / cr * static_cast<acc_t>(lr.v[e]);
     const int64_t end = row_ptr[r + 1];
     for (int64_t p = row_ptr[r]; p < end; ++p) {
-      const int64_t i = order[p] / k;
+      const int64_t i = source[p];
       const Pack<T, VEC> ui = load_pack<T, VEC>(u + i * packs * VEC, pack);
       const Pack<T, VEC> gi = load_pack<T, VEC>(grad_out + i * packs * VEC, pack);
-      const acc_t ci = static_cast<acc_t>(counts[i]);
+      const acc_t inv_ci = acc_t(1) / static_cast<acc_t>(counts[i]);  // one division per slot, not per channel
 #pragma unroll
       for (int e = 0; e < VEC; ++e) {
         if (static_cast<acc_t>(ur.v[e]) - static_cast<acc_t>(ui.v[e]) > acc_t(0))
-          acc[e] += static_cast<acc_t>(gi.v[e]) / ci;
+          acc[e] += static_cast<acc_t>(gi.v[e]) * inv_ci;
       }
     }
     Pack<T, VEC> o;
@@ -307,6 +307,7 @@ at::Tensor edge_relu_mean_backward_cuda(const at::Tensor& grad_out, const at::Te
   at::Tensor grad_u = at::empty_like(u);
   if (n == 0 || C == 0) return grad_u;
   const InverseMap inv = inverse_map(idx, n);
+  const at::Tensor source = source_rows(inv, k);
   const at::Tensor counts = valid_counts(idx);
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, u.scalar_type(), "edge_relu_mean_backward_cuda", [&] {
     const scalar_t* U = u.const_data_ptr<scalar_t>();
@@ -315,8 +316,8 @@ at::Tensor edge_relu_mean_backward_cuda(const at::Tensor& grad_out, const at::Te
     scalar_t* GU = grad_u.mutable_data_ptr<scalar_t>();
     launch_rows<scalar_t>(n, C, {U, G, GU, L}, [&](auto vec, dim3 grid, dim3 block, cudaStream_t stream) {
       edge_relu_mean_backward_kernel<scalar_t, decltype(vec)::value><<<grid, block, 0, stream>>>(
-          G, U, L, counts.const_data_ptr<int64_t>(), inv.order.const_data_ptr<int64_t>(),
-          inv.row_ptr.const_data_ptr<int64_t>(), GU, n, k, C / vec);
+          G, U, L, counts.const_data_ptr<int64_t>(), source.const_data_ptr<int64_t>(),
+          inv.row_ptr.const_data_ptr<int64_t>(), GU, n, C / vec);
     });
   });
   return grad_u;

@@ -108,21 +108,28 @@ __device__ __forceinline__ acc_t warp_sum(acc_t v) {
   return v;
 }
 
-// out[r] = sum over p in [row_ptr[r], row_ptr[r+1]) of scale[s] * src[s / src_div], s = order[p]:
-// the deterministic transpose of a gather (scale = nullptr means 1). Accumulates in acc_t, in the
-// order of the inverse map.
+// The row each slot of the inverse map reads in the backward passes: slot / per_row (the slot's
+// neighbourhood), divided once here rather than by every thread of every channel pack (a 64-bit
+// division is dozens of instructions on the GPU).
+inline at::Tensor source_rows(const InverseMap& inv, int64_t per_row) {
+  return per_row == 1 ? inv.order : at::div(inv.order, per_row, "floor");
+}
+
+// out[r] = sum over p in [row_ptr[r], row_ptr[r+1]) of scale[order[p]] * src[source[p]]: the
+// deterministic transpose of a gather (scale = nullptr means 1; source from `source_rows`).
+// Accumulates in acc_t, in the order of the inverse map.
 template <typename T, int VEC>
 __global__ void __launch_bounds__(kThreads) inverse_gather_sum_kernel(
     const T* __restrict__ src, const T* __restrict__ scale, const int64_t* __restrict__ order,
-    const int64_t* __restrict__ row_ptr, T* __restrict__ out, int64_t rows, int64_t packs, int64_t src_div) {
+    const int64_t* __restrict__ source, const int64_t* __restrict__ row_ptr, T* __restrict__ out, int64_t rows,
+    int64_t packs) {
   using acc_t = at::opmath_type<T>;
   MSECNET_FOR_ROW_PACKS(r, pack, rows, packs) {
     acc_t acc[VEC] = {};
     const int64_t end = row_ptr[r + 1];
     for (int64_t p = row_ptr[r]; p < end; ++p) {
-      const int64_t s = order[p];
-      const acc_t w = scale ? static_cast<acc_t>(scale[s]) : acc_t(1);
-      const Pack<T, VEC> v = load_pack<T, VEC>(src + (s / src_div) * packs * VEC, pack);
+      const acc_t w = scale ? static_cast<acc_t>(scale[order[p]]) : acc_t(1);
+      const Pack<T, VEC> v = load_pack<T, VEC>(src + source[p] * packs * VEC, pack);
 #pragma unroll
       for (int e = 0; e < VEC; ++e) acc[e] += w * static_cast<acc_t>(v.v[e]);
     }
@@ -138,13 +145,15 @@ inline void inverse_gather_sum(const at::Tensor& src, const at::Tensor& scale, c
                                const at::Tensor& out, int64_t src_div) {
   const int64_t rows = out.size(0), C = out.size(1);
   if (rows == 0 || C == 0) return;
+  const at::Tensor source = source_rows(inv, src_div);
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, src.scalar_type(), "inverse_gather_sum", [&] {
     const scalar_t* S = src.const_data_ptr<scalar_t>();
     const scalar_t* W = scale.defined() ? scale.const_data_ptr<scalar_t>() : nullptr;
     scalar_t* O = out.mutable_data_ptr<scalar_t>();
     launch_rows<scalar_t>(rows, C, {S, O}, [&](auto vec, dim3 grid, dim3 block, cudaStream_t stream) {
       inverse_gather_sum_kernel<scalar_t, decltype(vec)::value><<<grid, block, 0, stream>>>(
-          S, W, inv.order.const_data_ptr<int64_t>(), inv.row_ptr.const_data_ptr<int64_t>(), O, rows, C / vec, src_div);
+          S, W, inv.order.const_data_ptr<int64_t>(), source.const_data_ptr<int64_t>(), inv.row_ptr.const_data_ptr<int64_t>(),
+          O, rows, C / vec);
     });
   });
 }
