@@ -42,7 +42,11 @@ def extract_patches(points, centers, k=PATCH_SIZE, offsets=None, center_offsets=
         raise ValueError(
             f"the cloud has {points.shape[0]} points but a patch needs k={k}; MSECNet works on "
             f"clouds of at least {k} points (upsample the cloud, or pass a smaller patch size)")
-    idx, dist2 = neighbourhoods(points, centers, k, offsets, center_offsets)
+    return patches_from_neighbourhoods(points, centers, *neighbourhoods(points, centers, k, offsets, center_offsets))
+
+
+def patches_from_neighbourhoods(points, centers, idx, dist2):
+    """The patches of `extract_patches` from neighbourhoods already found (`neighbourhoods`)."""
     local = points[idx] - points[centers].unsqueeze(1)
     scale = dist2[:, -1:].sqrt().clamp_min(torch.finfo(dist2.dtype).tiny).unsqueeze(-1).to(points.dtype)
     local = local / scale

@@ -219,17 +219,21 @@ def test_torch_in_torch_out_same_seed_same_normals(numpy_normals, model, cloud):
     assert model.training is False
 
 
-def test_patch_chunks_do_not_change_the_normals(model, cloud, monkeypatch):
-    """Patches are built and merged for many batches at once; any chunk size gives the same normals
-    (on the CPU bit for bit; the orchestration is the same on every device)."""
-    from msecnet.inference import estimate
-    run = dict(model=model, device="cpu", patch_size=PATCH, batch_size=8, seed=2)
-    monkeypatch.setattr(estimate, "PATCH_CHUNK", 8)  # one batch per chunk: the per-batch build
-    per_batch = estimate_normals(cloud, **run)
-    monkeypatch.setattr(estimate, "PATCH_CHUNK", 20)  # not a multiple of the batch: rounds to 16
-    np.testing.assert_array_equal(estimate_normals(cloud, **run), per_batch)
-    monkeypatch.setattr(estimate, "PATCH_CHUNK", 4096)  # every patch at once
-    np.testing.assert_array_equal(estimate_normals(cloud, **run), per_batch)
+def test_pipelined_stages_equal_their_plain_composition(model, cloud):
+    """estimate_normals overlaps the cover's passes with the batches; its normals equal those of the
+    stages one after the other (cover, patches by a fresh search, forward, merge) bit for bit."""
+    from msecnet.inference.estimate import centred
+    from msecnet.patches import extract_patches
+    xyz = centred(torch.from_numpy(cloud), "cpu")
+    merger = NormalMerger(xyz.shape[0], "cpu")
+    with torch.inference_mode():
+        patches = extract_patches(xyz, patch_cover(xyz, PATCH, seed=2), k=PATCH)
+        for start in range(0, patches.idx.shape[0], 8):
+            predicted = model(patches.xyz[start:start + 8])
+            merger.update(patches.idx[start:start + 8], predicted @ patches.rotation[start:start + 8].transpose(1, 2))
+    expected = torch.nn.functional.normalize(merger.result(), dim=1).numpy()
+    normals = estimate_normals(cloud, model=model, device="cpu", patch_size=PATCH, batch_size=8, seed=2)
+    np.testing.assert_array_equal(normals, expected)
 
 
 def test_cover_candidate_counts_do_not_change_the_normals(model, cloud):

@@ -87,6 +87,14 @@ def patch_cover(points, patch_size=PATCH_SIZE, seed=0, first_candidates=512, max
     Returns int64 centre rows in selection order, on the points' device. The candidate counts (the
     first pass's, and the cap of later ones, which take twice what the pass before accepted) trade
     passes against the size of each pass's kNN and table; any values give the same cover."""
+    return torch.cat([centres for centres, _, _ in cover_passes(points, patch_size, seed, first_candidates,
+                                                               max_candidates)])
+
+
+def cover_passes(points, patch_size=PATCH_SIZE, seed=0, first_candidates=512, max_candidates=1024):
+    """`patch_cover` pass by pass: yields (centres, idx, dist2) of each pass's picks, in selection
+    order, with their patches' neighbourhoods as `neighbourhoods` gives them (idx (P, k) int64 rows,
+    centre first; dist2 (P, k) ascending), so patches can be built without another search."""
     _check(points, patch_size)
     _check_positive(first_candidates=first_candidates, max_candidates=max_candidates)
     n, inner = points.shape[0], inner_size(patch_size)
@@ -94,7 +102,6 @@ def patch_cover(points, patch_size=PATCH_SIZE, seed=0, first_candidates=512, max
     potential = initial_potential(n, seed, device)
     covered = torch.zeros(n, dtype=torch.bool, device=device)
     slot = torch.full((n,), -1, dtype=torch.int64, device=device)  # a row's place among the candidates
-    chosen = []
     candidates = first_candidates
     while True:
         order = torch.sort(potential, stable=True).indices  # (potential, index) order
@@ -127,9 +134,9 @@ def patch_cover(points, patch_size=PATCH_SIZE, seed=0, first_candidates=512, max
         picks = picks[:last_needed + 1] if done else picks[:count]
         covered[idx[picks].reshape(-1)] = True
         potential.index_add_(0, idx[picks, :inner].reshape(-1), increments[picks].reshape(-1))
-        chosen.append(cand[picks])
+        yield cand[picks], idx[picks], dist2[picks]
         if done:
-            return torch.cat(chosen)
+            return
         candidates = min(max(2 * picks.numel(), 32), max_candidates)
 
 

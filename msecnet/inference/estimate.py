@@ -2,7 +2,12 @@
 run the model on batches of patches, rotate the predictions back and merge them per point.
 
 Everything after loading runs on one device; memory is O(n) for the cloud plus O(batch_size) for the
-patches in flight, so clouds of tens of millions of points stream through in batches."""
+patches in flight, so clouds of tens of millions of points stream through in batches.
+
+The stages overlap: each pass of the cover yields its centres with their neighbourhoods, which become
+patches without another search, and the network runs on them while the next pass is chosen. On CUDA
+the cover and the patch building run on a high-priority stream of their own, whose host syncs (one
+per pass) then wait only for that stream, not for the network's batches queued on the main one."""
 import contextlib
 import time
 
@@ -10,18 +15,17 @@ import numpy as np
 import torch
 
 from ..ops import _backend
-from ..patches import PATCH_SIZE, extract_patches
+from ..patches import PATCH_SIZE, Patches, patches_from_neighbourhoods
 from ..utils import progress as progress_bar
 from . import graphs
-from .cover import patch_cover
+from .cover import cover_passes
 from .merge import MERGES, NormalMerger
 
 PRECISIONS = {"fp32": None, "tf32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 _SHOW_BAR_FROM = 20  # batches; shorter runs finish before a bar is worth drawing
-# Patches are built and merged for about this many centres at once (a whole number of batches):
-# one kNN call (one search grid over the cloud) and one merge (one host sync, a few dozen small
-# kernels) per chunk rather than per batch; ~75 MB of patches and predictions at 700.
-PATCH_CHUNK = 2048
+# A smooth surface's cover puts each point in about 2.5-3 patches: the expected number of patches
+# (known only once the cover is done) for the progress bar and the CUDA-graph decision.
+_PATCHES_PER_POINT = 2.5
 
 
 def estimate_normals(points, model=None, device=None, precision="fp32", batch_size=128, merge="ema",
@@ -82,28 +86,34 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
     model.eval()
     try:
         with torch.inference_mode(), _tf32(False):  # patches, rotations and merge in strict fp32
-            with stage("cover"):
-                centers = patch_cover(xyz, patch_size, seed, *(cover_candidates or ()))
-            merger = NormalMerger(xyz.shape[0], device, merge)
-            batches = range(0, centers.shape[0], batch_size)
-            forward = _BatchForward(model, precision, device, batch_size, patch_size, cuda_graphs, compile,
-                                    len(batches))
+            expected = -(-int(_PATCHES_PER_POINT * xyz.shape[0] / patch_size) // batch_size)  # batches
+            forward = _BatchForward(model, precision, device, batch_size, patch_size, cuda_graphs, compile, expected)
             if progress is None:  # None lets the bar decide by whether stderr is a terminal
-                hide = True if len(batches) < _SHOW_BAR_FROM else None
+                hide = True if expected < _SHOW_BAR_FROM else None
             else:
                 hide = not progress
-            chunk = batch_size * max(1, PATCH_CHUNK // batch_size)
-            for start in progress_bar(batches, desc="msecnet patches", unit="batch", disable=hide):
-                at = start % chunk
-                if at == 0:
-                    with stage("patches"):
-                        built = extract_patches(xyz, centers[start:start + chunk], k=patch_size)
-                        predicted = torch.empty_like(built.xyz)
-                with stage("forward"):
-                    predicted[at:at + batch_size] = forward(built.xyz[at:at + batch_size])
-                if at + batch_size >= built.idx.shape[0]:  # the chunk's last batch
+            merger = NormalMerger(xyz.shape[0], device, merge)
+            queue = _PatchQueue()
+            cover = _SideStream(device)
+            passes = cover_passes(xyz, patch_size, seed, *(cover_candidates or ()))
+            bar = progress_bar(total=expected, desc="msecnet patches", unit="batch", disable=hide)
+            while True:
+                with cover:  # the next pass and its patches, beside the batches in flight
+                    with stage("cover"):
+                        found = next(passes, None)
+                    if found is not None:
+                        with stage("patches"):
+                            queue.push(cover.hand_over(patches_from_neighbourhoods(xyz, *found)))
+                while len(queue) >= batch_size or (found is None and len(queue)):
+                    batch = queue.pop(batch_size)
+                    with stage("forward"):
+                        predicted = forward(batch.xyz)
                     with stage("merge"):
-                        merger.update(built.idx, built.from_frame(predicted))
+                        merger.update(batch.idx, batch.from_frame(predicted))
+                    bar.update(1)
+                if found is None:
+                    break
+            bar.close()
             normals = merger.result()
     finally:
         model.train(was_training)
@@ -111,6 +121,74 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
         from ..surface.orient import orient_normals
         normals = orient_normals(tensor, normals, viewpoint=viewpoint)
     return restore(normals)
+
+
+class _PatchQueue:
+    """Patches in selection order, pushed a cover pass at a time and popped a batch at a time."""
+
+    def __init__(self):
+        self.parts, self.size = [], 0
+
+    def __len__(self):
+        return self.size
+
+    def push(self, patches):
+        self.parts.append(patches)
+        self.size += patches.idx.shape[0]
+
+    def pop(self, count):
+        taken, need = [], min(count, self.size)
+        while need:
+            part = self.parts[0]
+            n = min(need, part.idx.shape[0])
+            taken.append(part if n == part.idx.shape[0] else _slice(part, 0, n))
+            self.parts[0] = _slice(part, n, part.idx.shape[0])
+            if self.parts[0].idx.shape[0] == 0:
+                self.parts.pop(0)
+            need -= n
+            self.size -= n
+        if len(taken) == 1:
+            return taken[0]
+        return Patches(*(torch.cat([getattr(t, f) for t in taken]) for f in _PATCH_FIELDS))
+
+
+_PATCH_FIELDS = ("idx", "xyz", "rotation", "dist2")
+
+
+def _slice(patches, start, stop):
+    return Patches(*(getattr(patches, f)[start:stop] for f in _PATCH_FIELDS))
+
+
+class _SideStream:
+    """`with side:` runs work on a high-priority CUDA stream of its own (a no-op elsewhere), after
+    what the current stream has queued; `hand_over(patches)` makes them safe to use on the main stream."""
+
+    def __init__(self, device):
+        self.stream = torch.cuda.Stream(device, priority=-1) if device.type == "cuda" else None
+        if self.stream is not None:
+            self.main = torch.cuda.current_stream(device)
+            self.stream.wait_stream(self.main)  # the centred cloud was made on the main stream
+        self._context = None
+
+    def __enter__(self):
+        if self.stream is not None:
+            self._context = torch.cuda.stream(self.stream)
+            self._context.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        if self._context is not None:
+            self._context.__exit__(*exc)
+            self._context = None
+        return False
+
+    def hand_over(self, patches):
+        """The main stream waits for the patches; their memory is not reused while it reads them."""
+        if self.stream is not None:
+            self.main.wait_stream(self.stream)
+            for f in _PATCH_FIELDS:
+                getattr(patches, f).record_stream(self.main)
+        return patches
 
 
 def centred(points, device):
