@@ -290,8 +290,8 @@ def test_cuda_graphs_see_weights_changed_in_place(model, cloud):
     net = copy.deepcopy(model).cuda()
     run = dict(model=net, device="cuda", patch_size=PATCH, batch_size=16, seed=3)
     before = estimate_normals(cloud, cuda_graphs=True, **run)
-    with torch.no_grad():
-        net.fusion.phi.linear.weight.mul_(-2.0)
+    with torch.no_grad():  # the head's first layer: kept folded with its BatchNorm
+        net.head[0].weight.add_(torch.randn_like(net.head[0].weight))
     recorded = estimate_normals(cloud, cuda_graphs=True, **run)
     eager = estimate_normals(cloud, cuda_graphs=False, **run)
     err = lambda a, b: np.degrees(np.arccos(np.clip(np.abs((a * b).sum(1)), 0, 1)))

@@ -107,7 +107,7 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
                 while len(queue) >= batch_size or (found is None and len(queue)):
                     batch = queue.pop(batch_size)
                     with stage("forward"):
-                        predicted = forward(batch.xyz)
+                        predicted = forward(batch.xyz).float()  # rotated back and merged in float32
                     with stage("merge"):
                         merger.update(batch.idx, batch.from_frame(predicted))
                     bar.update(1)
