@@ -7,7 +7,7 @@ import torch.nn.functional as F
 
 from msecnet import ops
 from msecnet.model import MSECNet, MSECNetConfig, normal_loss
-from msecnet.model.layers import EdgeConv, Neighbourhood, PNConv, knn_rows, neighbourhood
+from msecnet.model.layers import EdgeConv, Neighbourhood, PNConv, kept_eval_weights, knn_rows, neighbourhood
 from msecnet.ops import _lib
 
 _NATIVE_OPS = ("fps", "knn", "interpolate", "interpolate_backward", "edge_relu_mean", "edge_relu_mean_backward",
@@ -218,6 +218,11 @@ def test_kept_eval_weights_follow_changes_of_the_parameters():
     with torch.no_grad():
         first = model(xyz)
         assert "_eval_weights" in vars(model.fusion.phi) and "_eval_weights" in vars(model.encoder.first.conv)
+        kept = kept_eval_weights(model)
+        assert kept and model.double()(xyz.double()).dtype == torch.float64
+        kept64 = kept_eval_weights(model)  # one set per dtype: the float32 set is still there
+        assert len(kept64) == 2 * len(kept) and all(any(k is t for t in kept64) for k in kept)
+        model.float()
         with torch.enable_grad():  # the uncached path (autograd on): the same function
             torch.testing.assert_close(model(xyz), first)
         model.fusion.phi.linear.weight.mul_(0.5)

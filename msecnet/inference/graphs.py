@@ -19,6 +19,8 @@ from collections import OrderedDict
 
 import torch
 
+from ..model.layers import kept_eval_weights
+
 # Captures kept, least recently used dropped first: e.g. a full-batch and a last-batch graph for two
 # models, or one model's full-batch graph and three last-batch sizes (a suite of clouds of different
 # sizes). Each holds its batch's activations in its own memory pool; a quarter-batch graph about a
@@ -39,6 +41,7 @@ class GraphedForward:
         self.graph = torch.cuda.CUDAGraph()
         with torch.cuda.graph(self.graph):
             self.output = forward(self.input)
+        self.weights = kept_eval_weights(model)  # what the graph reads: alive as long as it is
 
     def __call__(self, xyz):
         self.input.copy_(pad(xyz, self.input.shape[0]))

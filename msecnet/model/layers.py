@@ -88,22 +88,29 @@ def compute_dtype(x):
 
 def eval_weights(owner, dtype, make):
     """make(): the eval-mode weights of module `owner` (BatchNorms folded in), returned cast to dtype.
-    Without autograd they are kept on the module while its parameters and buffers are unchanged (same
-    storage, same version counter), so a forward does not fold and cast them again: ~8 small kernels
-    a layer, ~300 a batch of patches. With autograd they are made every time, so gradients reach the
-    parameters."""
+    Without autograd they are kept on the module, one set per dtype, while its parameters and buffers
+    are unchanged (same storage, same version counter), so a forward does not fold and cast them
+    again: ~8 small kernels a layer, ~300 a batch of patches. With autograd they are made every time,
+    so gradients reach the parameters. A CUDA graph reads the kept tensors: `kept_eval_weights`."""
     sources = list(owner.parameters()) + list(owner.buffers())
     if torch.is_grad_enabled() or torch.compiler.is_compiling() or any(t.is_inference() for t in sources):
         return tuple(t.to(dtype) for t in make())
-    key = (dtype, tuple((t.data_ptr(), t._version) for t in sources))
-    kept = owner.__dict__.get("_eval_weights")
-    if kept is not None and kept[0] == key:
-        return kept[1]
+    key = tuple((t.data_ptr(), t._version) for t in sources)
+    kept = owner.__dict__.setdefault("_eval_weights", {})
+    if dtype in kept and kept[dtype][0] == key:
+        return kept[dtype][1]
     weights = tuple(t.to(dtype).contiguous() for t in make())
     # Made inside a CUDA graph capture, they would hold values only during replays: not kept.
     if not (sources[0].is_cuda and torch.cuda.is_current_stream_capturing()):
-        owner.__dict__["_eval_weights"] = (key, weights)
+        kept[dtype] = (key, weights)
     return weights
+
+
+def kept_eval_weights(model):
+    """Every tensor that `eval_weights` keeps on the modules of `model`: a CUDA graph that read them
+    holds these references, so their memory outlives a later replacement (e.g. after an in-place
+    change of a parameter) for as long as the graph exists."""
+    return [t for m in model.modules() for _, weights in m.__dict__.get("_eval_weights", {}).values() for t in weights]
 
 
 def linear_relu(x, weight, bias):
