@@ -299,6 +299,26 @@ def test_cuda_graphs_see_weights_changed_in_place(model, cloud):
     graphs.clear_cache()
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+def test_cuda_graphs_of_two_precisions_replay_after_each_other(model, cloud):
+    """Each precision keeps its own folded weights, and a graph holds the ones it read: an fp32 graph
+    replayed after a bf16 capture (which empties the allocator's cache) must still read live memory."""
+    from msecnet.inference import graphs
+    if not ops.has_cuda_kernels():
+        pytest.skip("this build of msecnet has no CUDA kernels")
+    graphs.clear_cache()
+    run = dict(model=copy.deepcopy(model).cuda(), device="cuda", patch_size=PATCH, batch_size=16, seed=3,
+               cuda_graphs=True)
+    err = lambda a, b: np.degrees(np.arccos(np.clip(np.abs((a * b).sum(1)), 0, 1)))
+    first = estimate_normals(cloud, precision="fp32", **run)  # records the fp32 graphs
+    half = estimate_normals(cloud, precision="bf16", **run)  # records the bf16 graphs
+    again = estimate_normals(cloud, precision="fp32", **run)  # replays the fp32 graphs
+    # up to the rounding of replays against eager first batches (see the test above)
+    assert np.median(err(again, first)) < 1e-3 and err(again, first).max() < 0.1
+    assert np.median(err(estimate_normals(cloud, precision="bf16", **run), half)) < 1e-3
+    graphs.clear_cache()
+
+
 def test_cover_candidate_counts_must_be_positive():
     points = torch.rand(200, 3)
     for bad in (dict(first_candidates=0), dict(max_candidates=-3), dict(max_candidates=2.5)):
