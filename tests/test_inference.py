@@ -140,11 +140,15 @@ def test_merge_equals_sequential_definition(merge, decay, gain, seed):
     order = torch.randperm(len(random_patches) + len(covering)).tolist()
     idx = torch.stack([(random_patches + covering)[i] for i in order])
     normals = torch.randn(idx.shape[0], k, 3)
-    merger = NormalMerger(num_points, "cpu", merge)
-    for start in range(0, idx.shape[0], 7):  # batches fed in patch order equal one long sequence
-        merger.update(idx[start:start + 7], normals[start:start + 7])
     expected = _sequential_merge(num_points, idx, normals, decay, gain)
-    torch.testing.assert_close(merger.result(), expected, rtol=0, atol=1e-6)
+    results = []
+    for chunk in (1, 10, 4096):  # folded per batch, every other batch, all at the end: the same bits
+        merger = NormalMerger(num_points, "cpu", merge, chunk=chunk)
+        for start in range(0, idx.shape[0], 7):  # batches fed in patch order equal one long sequence
+            merger.update(idx[start:start + 7], normals[start:start + 7])
+        results.append(merger.result())
+        torch.testing.assert_close(results[-1], expected, rtol=0, atol=1e-6)
+    assert all(torch.equal(r, results[0]) for r in results)
 
 
 @pytest.mark.parametrize("decay,gain", [(0.9, 0.1), (1.0, 1.0)])
@@ -166,8 +170,10 @@ def test_merge_fold_kernel_equals_its_reference_bit_for_bit(decay, gain, seed, d
     with pytest.raises(RuntimeError, match="a row per entry of rows"):
         ops._lib.ops().merge_fold(pred, rows, vectors[:-1], decay, gain)
     if device.type == "cpu":  # on CUDA the rows are the caller's contract (the cover's own rows)
-        with pytest.raises(RuntimeError, match="rows holds indices"):
+        with pytest.raises(RuntimeError, match=r"rows holds points in \[2, 5\]"):
             ops._lib.ops().merge_fold(pred, rows + 2, vectors, decay, gain)
+        with pytest.raises(RuntimeError, match=r"rows holds points in \[-1, 3\]"):
+            ops._lib.ops().merge_fold(pred, torch.tensor([-1, 3, 3]), vectors, decay, gain)
 
 
 def test_merge_refuses_points_without_prediction():

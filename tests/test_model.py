@@ -210,6 +210,7 @@ def test_eval_mode_is_deterministic():
 def test_kept_eval_weights_follow_changes_of_the_parameters():
     """Eval mode without autograd keeps each layer's folded weights; changing a parameter or a
     running statistic in place, or loading a state dict, must be seen by the next forward."""
+    from msecnet.model import layers
     torch.manual_seed(7)
     model = MSECNet(256)
     xyz = _patches(2, 36, seed=7)
@@ -217,12 +218,13 @@ def test_kept_eval_weights_follow_changes_of_the_parameters():
     model.eval()
     with torch.no_grad():
         first = model(xyz)
-        assert "_eval_weights" in vars(model.fusion.phi) and "_eval_weights" in vars(model.encoder.first.conv)
         kept = kept_eval_weights(model)
+        assert any(t.shape == model.fusion.phi.linear.weight.shape for t in kept)
         assert kept and model.double()(xyz.double()).dtype == torch.float64
         kept64 = kept_eval_weights(model)  # one set per dtype: the float32 set is still there
         assert len(kept64) == 2 * len(kept) and all(any(k is t for t in kept64) for k in kept)
         model.float()
+        assert not any(vars(m).get("_eval_weights") for m in model.modules())  # kept outside: copies stay clean
         with torch.enable_grad():  # the uncached path (autograd on): the same function
             torch.testing.assert_close(model(xyz), first)
         model.fusion.phi.linear.weight.mul_(0.5)
@@ -234,6 +236,10 @@ def test_kept_eval_weights_follow_changes_of_the_parameters():
         torch.testing.assert_close(changed, fresh(xyz))
         other = MSECNet(256).eval()
         model.load_state_dict(other.state_dict())  # copied in place: same storage, new versions
+        torch.testing.assert_close(model(xyz), other(xyz))
+        model.fusion.phi.linear.weight.data.mul_(3.0)  # .data bypasses the version counter ...
+        layers.drop_eval_weights(model)  # ... so the caller drops the kept weights
+        other.load_state_dict(model.state_dict())
         torch.testing.assert_close(model(xyz), other(xyz))
 
 

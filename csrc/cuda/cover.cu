@@ -23,8 +23,9 @@ constexpr int64_t kNone = INT64_MAX;
 struct Key {
   int64_t potential, row, slot;
 };
-__device__ __forceinline__ bool before(const Key& a, const Key& b) {
-  return a.potential < b.potential || (a.potential == b.potential && a.row < b.row);
+__device__ __forceinline__ bool before(const Key& a, const Key& b) {  // (potential, row, slot) order, as the CPU's
+  return a.potential < b.potential ||
+         (a.potential == b.potential && (a.row < b.row || (a.row == b.row && a.slot < b.slot)));
 }
 __device__ __forceinline__ Key warp_min(Key k) {
   for (int offset = 16; offset > 0; offset /= 2) {
@@ -35,8 +36,7 @@ __device__ __forceinline__ Key warp_min(Key k) {
   return k;
 }
 
-// p: scratch (m,) holding the running potentials, each entry owned by one thread. Rows are distinct,
-// so the minimum is unique.
+// p: scratch (m,) holding the running potentials, each entry owned by one thread.
 __global__ void __launch_bounds__(kReplayThreads) cover_replay_kernel(
     const int64_t* __restrict__ potential, const int64_t* __restrict__ rows, const int64_t* __restrict__ bound,
     const int64_t* __restrict__ among, int64_t stride, int64_t* __restrict__ p, int64_t* __restrict__ picks,

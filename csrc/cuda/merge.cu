@@ -19,7 +19,10 @@ constexpr int kFoldThreads = 256;
 
 __global__ void __launch_bounds__(kFoldThreads) merge_fold_kernel(
     const int64_t* __restrict__ order, const int64_t* __restrict__ row_ptr, const float* __restrict__ vectors,
-    float* __restrict__ out, int64_t n, float decay, float gain) {
+    float* __restrict__ out, int64_t n, int64_t entries, float decay, float gain) {
+  // The map parks rows outside [0, n) past its last bucket: any there is a caller's error.
+  if (blockIdx.x == 0 && threadIdx.x == 0)
+    CUDA_KERNEL_ASSERT_MSG(row_ptr[n] == entries, "msecnet: merge_fold rows outside 0..n-1");
   for (int64_t r = blockIdx.x * int64_t(blockDim.x) + threadIdx.x; r < n; r += int64_t(gridDim.x) * blockDim.x) {
     const int64_t begin = row_ptr[r], end = row_ptr[r + 1];
     if (begin == end) continue;
@@ -40,13 +43,11 @@ at::Tensor merge_fold_cuda(const at::Tensor& pred, const at::Tensor& rows, const
   const int64_t n = pred.size(0);
   at::Tensor out = pred.clone();
   if (rows.numel() == 0 || n == 0) return out;
-  // Rows out of range are parked or never visited by the map; valid rows are the caller's contract
-  // (patch rows of the cloud), checked on the host side only on the CPU.
   const InverseMap inv = inverse_map(rows, n);
   const int64_t blocks = std::min<int64_t>((n + kFoldThreads - 1) / kFoldThreads, 1 << 16);
   merge_fold_kernel<<<static_cast<unsigned>(blocks), kFoldThreads, 0, c10::cuda::getCurrentCUDAStream()>>>(
       inv.order.const_data_ptr<int64_t>(), inv.row_ptr.const_data_ptr<int64_t>(), vectors.const_data_ptr<float>(),
-      out.mutable_data_ptr<float>(), n, static_cast<float>(decay), static_cast<float>(gain));
+      out.mutable_data_ptr<float>(), n, rows.numel(), static_cast<float>(decay), static_cast<float>(gain));
   C10_CUDA_KERNEL_LAUNCH_CHECK();
   return out;
 }

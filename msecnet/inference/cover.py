@@ -150,7 +150,7 @@ def replay(potential, rows, bound, among):
     backend, `replay_reference`."""
     if not _backend.native():
         return replay_reference(potential, rows, bound, among)
-    return ops().cover_replay(potential, rows, bound, among)
+    return ops().cover_replay(potential.contiguous(), rows.contiguous(), bound.contiguous(), among)
 
 
 @register_fake("cover_replay")

@@ -11,7 +11,8 @@ kernels inside a capture and for the padded batch), and replays are deterministi
 that never wait for the device, which is why the model's neighbourhoods use `knn_batched`. The
 graph reads the eval-mode weights the layers keep (BatchNorms folded in, `layers.eval_weights`), so
 the cache keys on where the parameters and buffers live and on their version counters: weights
-changed in place, a model moved or re-created all get a new capture.
+changed in place, a model moved or re-created all get a new capture. Writes through `.data` bypass
+version counters: after those, call `msecnet.model.layers.drop_eval_weights(model)` and `clear_cache()`.
 """
 import warnings
 import weakref

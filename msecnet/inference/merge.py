@@ -17,26 +17,42 @@ from ..ops import _backend
 from ..ops._lib import ops, register_fake
 
 MERGES = {"ema": (0.9, 0.1), "mean": (1.0, 1.0)}  # (decay of the running value, weight of a new one)
+# Patches folded at once: each fold also costs a pass over all the cloud's points (its inverse map and
+# the new running values), which for 10 M points and one batch of 128 patches outweighs the entries.
+MERGE_CHUNK = 2048
 
 
 class NormalMerger:
-    """Running merge over batches of patches, fed in patch order; `result()` gives unit normals."""
+    """Running merge over batches of patches, fed in patch order; `result()` gives unit normals.
+    Batches are buffered and folded MERGE_CHUNK patches at a time (any chunk gives the same bits)."""
 
-    def __init__(self, num_points, device, merge="ema"):
+    def __init__(self, num_points, device, merge="ema", chunk=MERGE_CHUNK):
         if merge not in MERGES:
             raise ValueError(f"unknown merge {merge!r}; choose one of {sorted(MERGES)}")
         self.decay, self.gain = MERGES[merge]
+        self.chunk = chunk
         self.pred = torch.zeros(num_points, 3, dtype=torch.float32, device=device)
         self.count = torch.zeros(num_points, dtype=torch.int32, device=device)
+        self.pending, self.pending_patches = [], 0
 
     def update(self, idx, normals):
         """Fold in patches idx (P, k) int64 rows with predictions normals (P, k, 3), in row order."""
-        rows = idx.reshape(-1)
-        self.pred = fold(self.pred, rows, normals.reshape(-1, 3).float(), self.decay, self.gain)
+        self.pending.append((idx.reshape(-1), normals.reshape(-1, 3).float()))
+        self.pending_patches += idx.shape[0]
+        if self.pending_patches >= self.chunk:
+            self._fold_pending()
+
+    def _fold_pending(self):
+        if not self.pending:
+            return
+        rows, vectors = (torch.cat(parts) for parts in zip(*self.pending))
+        self.pending, self.pending_patches = [], 0
+        self.pred = fold(self.pred, rows, vectors, self.decay, self.gain)
         self.count.index_add_(0, rows, torch.ones_like(rows, dtype=torch.int32))
 
     def result(self):
         """Unit normals (n, 3) float32; every point must have received at least one prediction."""
+        self._fold_pending()
         missing = (self.count == 0).nonzero().reshape(-1)
         if missing.numel():
             raise RuntimeError(f"{missing.numel()} points received no prediction (first rows: "

@@ -5,6 +5,7 @@ indices are global rows of that flattening, so the fused ops of `msecnet.ops` ap
 every BatchNorm sees all (point[, neighbour]) entries, as the plain implementation's does.
 Coordinates stay in the parameters' dtype (fp32 under autocast); only features become half.
 """
+import weakref
 from typing import NamedTuple
 
 import torch
@@ -86,31 +87,47 @@ def compute_dtype(x):
     return x.dtype
 
 
+# module -> {(dtype, device): (key, sources, weights)}: outside the modules, so copies, pickles and
+# DataParallel replicas of a model never share or carry them.
+_KEPT = weakref.WeakKeyDictionary()
+
+
 def eval_weights(owner, dtype, make):
     """make(): the eval-mode weights of module `owner` (BatchNorms folded in), returned cast to dtype.
-    Without autograd they are kept on the module, one set per dtype, while its parameters and buffers
-    are unchanged (same storage, same version counter), so a forward does not fold and cast them
-    again: ~8 small kernels a layer, ~300 a batch of patches. With autograd they are made every time,
-    so gradients reach the parameters. A CUDA graph reads the kept tensors: `kept_eval_weights`."""
+    Without autograd they are kept, one set per dtype and device, while the module's parameters and
+    buffers are unchanged (same storage, same version counter), so a forward does not fold and cast
+    them again: ~8 small kernels a layer, ~300 a batch of patches. The sources are held with the set,
+    so a replaced parameter's address cannot come back for another tensor and pass for unchanged.
+    Writes through `.data` bypass version counters: after those, `drop_eval_weights(model)`. With
+    autograd they are made every time, so gradients reach the parameters. A CUDA graph reads the
+    kept tensors: `kept_eval_weights`."""
     sources = list(owner.parameters()) + list(owner.buffers())
     if torch.is_grad_enabled() or torch.compiler.is_compiling() or any(t.is_inference() for t in sources):
         return tuple(t.to(dtype) for t in make())
     key = tuple((t.data_ptr(), t._version) for t in sources)
-    kept = owner.__dict__.setdefault("_eval_weights", {})
-    if dtype in kept and kept[dtype][0] == key:
-        return kept[dtype][1]
+    kept = _KEPT.setdefault(owner, {})
+    slot = (dtype, sources[0].device if sources else None)
+    entry = kept.get(slot)
+    if entry is not None and entry[0] == key:
+        return entry[2]
     weights = tuple(t.to(dtype).contiguous() for t in make())
     # Made inside a CUDA graph capture, they would hold values only during replays: not kept.
-    if not (sources[0].is_cuda and torch.cuda.is_current_stream_capturing()):
-        kept[dtype] = (key, weights)
+    if not (sources and sources[0].is_cuda and torch.cuda.is_current_stream_capturing()):
+        kept[slot] = (key, sources, weights)
     return weights
 
 
 def kept_eval_weights(model):
-    """Every tensor that `eval_weights` keeps on the modules of `model`: a CUDA graph that read them
+    """Every tensor that `eval_weights` keeps for the modules of `model`: a CUDA graph that read them
     holds these references, so their memory outlives a later replacement (e.g. after an in-place
     change of a parameter) for as long as the graph exists."""
-    return [t for m in model.modules() for _, weights in m.__dict__.get("_eval_weights", {}).values() for t in weights]
+    return [t for m in model.modules() for *_, weights in _KEPT.get(m, {}).values() for t in weights]
+
+
+def drop_eval_weights(model):
+    """Forget the kept eval weights of every module of `model` (the next eval forward folds again)."""
+    for m in model.modules():
+        _KEPT.pop(m, None)
 
 
 def linear_relu(x, weight, bias):
