@@ -220,11 +220,15 @@ def test_kept_eval_weights_follow_changes_of_the_parameters():
         first = model(xyz)
         kept = kept_eval_weights(model)
         assert any(t.shape == model.fusion.phi.linear.weight.shape for t in kept)
-        assert kept and model.double()(xyz.double()).dtype == torch.float64
-        kept64 = kept_eval_weights(model)  # one set per dtype: the float32 set is still there
-        assert len(kept64) == 2 * len(kept) and all(any(k is t for t in kept64) for k in kept)
-        model.float()
         assert not any(vars(m).get("_eval_weights") for m in model.modules())  # kept outside: copies stay clean
+        model.double()  # moving or casting the model drops what it kept
+        assert kept_eval_weights(model) == [] and model(xyz.double()).dtype == torch.float64
+        model.float()
+        lbr = model.fusion.phi  # one set per dtype: an fp32 and an fp64 run both stay
+        make = lambda: layers.fold_batchnorm(lbr.linear.weight, lbr.linear.bias, lbr.bn)
+        fp32, fp64 = layers.eval_weights(lbr, torch.float32, make), layers.eval_weights(lbr, torch.float64, make)
+        assert [t.dtype for t in kept_eval_weights(lbr)] == [torch.float32] * 2 + [torch.float64] * 2
+        assert layers.eval_weights(lbr, torch.float32, make)[0] is fp32[0] and fp64[0].dtype == torch.float64
         with torch.enable_grad():  # the uncached path (autograd on): the same function
             torch.testing.assert_close(model(xyz), first)
         model.fusion.phi.linear.weight.mul_(0.5)

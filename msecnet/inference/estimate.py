@@ -77,7 +77,8 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
     if model is None:
         from ..pretrained import load_pretrained
         model = load_pretrained(device=device)
-    model = model.to(device)
+    if any(not _on(p.device, device) for p in model.parameters()):  # .to() would also drop the kept eval weights
+        model = model.to(device)
     stage = _StageTimer(timings, device)
 
     xyz = centred(tensor, device)
@@ -232,6 +233,14 @@ def _check_points(points, patch_size):
         raise ValueError(f"the cloud has {points.shape[0]} points but MSECNet needs at least {patch_size} "
                          f"(one patch); use a classical estimator for tiny clouds (msecnet predict "
                          f"--method pca) or a denser sampling")
+
+
+def _on(actual, wanted):
+    """Whether a tensor on `actual` is on the device `wanted` names ("cuda" = the current CUDA device)."""
+    if actual.type != wanted.type:
+        return False
+    index = wanted.index if wanted.index is not None or wanted.type != "cuda" else torch.cuda.current_device()
+    return actual.index == index
 
 
 def _resolve_device(device, model, points):

@@ -19,7 +19,7 @@ from torch import nn
 from msecnet import ops
 from .layers import (LBR, AdaptiveLaplacian, Downsample, EdgeConditioning, EdgeConv,
                      MultiScaleFusion, PNConv, RawLaplacian, ResidualBlock, Upsample,
-                     feature_knn_rows, interpolation, knn_rows, lbr_eval, max_over, neighbourhood)
+                     drop_eval_weights, feature_knn_rows, interpolation, knn_rows, lbr_eval, max_over, neighbourhood)
 
 ENCODER_CHANNELS = (64, 128, 256, 512)  # f^1..f^4 of the PointNet++-style backbone
 DGCNN_CHANNELS = (64, 64, 128, 256)     # the 4 EdgeConv outputs of the DGCNN backbone
@@ -229,6 +229,12 @@ class MSECNet(nn.Module):
             self.conditioning = EdgeConditioning(D_OUT, d, cfg.conditioning)
         self.head = nn.Sequential(nn.Linear(D_OUT, D_OUT), nn.BatchNorm1d(D_OUT), nn.ReLU(),
                                   nn.Dropout(cfg.dropout), nn.Linear(D_OUT, 3))
+
+    def _apply(self, fn, *args, **kwargs):
+        """Behind .to(), .cuda(), .half() and the like: the kept eval weights (layers.eval_weights) hold
+        the old parameters, so they are dropped rather than left pinning memory on the old device."""
+        drop_eval_weights(self)
+        return super()._apply(fn, *args, **kwargs)
 
     @classmethod
     def from_config(cls, config):
