@@ -9,6 +9,7 @@ patches without another search, and the network runs on them while the next pass
 the cover and the patch building run on a high-priority stream of their own, whose host syncs (one
 per pass) then wait only for that stream, not for the network's batches queued on the main one."""
 import contextlib
+import dataclasses
 import time
 
 import numpy as np
@@ -77,7 +78,7 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
     if model is None:
         from ..pretrained import load_pretrained
         model = load_pretrained(device=device)
-    if any(not _on(p.device, device) for p in model.parameters()):  # .to() would also drop the kept eval weights
+    if any(p.device != device for p in model.parameters()):  # .to() would also drop the kept eval weights
         model = model.to(device)
     stage = _StageTimer(timings, device)
 
@@ -153,7 +154,7 @@ class _PatchQueue:
         return Patches(*(torch.cat([getattr(t, f) for t in taken]) for f in _PATCH_FIELDS))
 
 
-_PATCH_FIELDS = ("idx", "xyz", "rotation", "dist2")
+_PATCH_FIELDS = tuple(f.name for f in dataclasses.fields(Patches))
 
 
 def _slice(patches, start, stop):
@@ -235,14 +236,6 @@ def _check_points(points, patch_size):
                          f"--method pca) or a denser sampling")
 
 
-def _on(actual, wanted):
-    """Whether a tensor on `actual` is on the device `wanted` names ("cuda" = the current CUDA device)."""
-    if actual.type != wanted.type:
-        return False
-    index = wanted.index if wanted.index is not None or wanted.type != "cuda" else torch.cuda.current_device()
-    return actual.index == index
-
-
 def _resolve_device(device, model, points):
     if device is not None:
         device = torch.device(device)
@@ -254,6 +247,8 @@ def _resolve_device(device, model, points):
         device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if device.type == "cuda" and not torch.cuda.is_available():
         raise RuntimeError("device 'cuda' was asked for but this torch has no usable CUDA device; use --device cpu")
+    if device.type == "cuda" and device.index is None:  # "cuda" = the current device, as tensors name it
+        device = torch.device("cuda", torch.cuda.current_device())
     return device
 
 
