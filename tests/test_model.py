@@ -7,6 +7,7 @@ import torch.nn.functional as F
 
 from msecnet import ops
 from msecnet.model import MSECNet, MSECNetConfig, normal_loss
+from msecnet.model.msecnet import _Hierarchy
 from msecnet.model.layers import EdgeConv, Neighbourhood, PNConv, kept_eval_weights, knn_rows, neighbourhood
 from msecnet.ops import _lib
 
@@ -107,6 +108,21 @@ def test_normalised_offsets_and_duplicate_guard():
     assert torch.allclose(radius[:40].amax(1), torch.ones(40))
     assert torch.equal(nb.idx[:40, 0], torch.arange(40))  # the query itself is neighbour 0
     assert torch.equal(nb.offset[40:], torch.zeros_like(nb.offset[40:]))
+
+
+@pytest.mark.parametrize("n", [700, 37])
+def test_pooling_neighbourhoods_equal_a_search_among_the_dense_points(device, seed, n):
+    """The hierarchy gathers each sampled point's pooling neighbours from its dense level's
+    neighbourhood: the same rows as a search of the coarse points among the dense ones, also with
+    duplicate points (exact distance ties) and coarse levels smaller than k."""
+    xyz = _patches(3, n, seed=seed)
+    xyz[:, 1::5] = xyz[:, 0::5][:, :xyz[:, 1::5].shape[1]].clone()  # duplicates
+    xyz = xyz.to(device)
+    geo = _Hierarchy(xyz, backbone_k=16, msec_k=9)
+    for level, (dense, coarse) in enumerate(zip(geo.xyz, geo.xyz[1:])):
+        searched = neighbourhood(coarse, dense, knn_rows(coarse, dense, 16)[0])
+        assert torch.equal(geo.pooling[level].idx, searched.idx), level
+        assert torch.equal(geo.pooling[level].offset, searched.offset), level
 
 
 def _plain_pnconv(conv, x, nb):

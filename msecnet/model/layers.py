@@ -36,7 +36,7 @@ class Interpolation(NamedTuple):
         return ops.interpolate(feat, self.idx, self.weight.to(feat.dtype))
 
 
-def _global_rows(idx, n):
+def global_rows(idx, n):
     """Local indices (B, M, k) into clouds of n points -> global rows (B*M, k) of the flattening."""
     batch, m, k = idx.shape
     base = torch.arange(batch, device=idx.device).view(batch, 1, 1) * n
@@ -293,7 +293,7 @@ def feature_knn_rows(x, batch, k):
         sq = (f * f).sum(-1)
         dist = sq.unsqueeze(2) + sq.unsqueeze(1) - 2.0 * f @ f.transpose(1, 2)
         idx = dist.topk(k, dim=-1, largest=False).indices
-    return _global_rows(idx, n)
+    return global_rows(idx, n)
 
 
 # ---- MSEC stream (MSECNET.md §3) ----

@@ -19,7 +19,8 @@ from torch import nn
 from msecnet import ops
 from .layers import (LBR, AdaptiveLaplacian, Downsample, EdgeConditioning, EdgeConv,
                      MultiScaleFusion, PNConv, RawLaplacian, ResidualBlock, Upsample,
-                     drop_eval_weights, feature_knn_rows, interpolation, knn_rows, lbr_eval, max_over, neighbourhood)
+                     drop_eval_weights, feature_knn_rows, global_rows, interpolation, knn_rows, lbr_eval, max_over,
+                     neighbourhood)
 
 ENCODER_CHANNELS = (64, 128, 256, 512)  # f^1..f^4 of the PointNet++-style backbone
 DGCNN_CHANNELS = (64, 64, 128, 256)     # the 4 EdgeConv outputs of the DGCNN backbone
@@ -148,19 +149,22 @@ class _Hierarchy:
     msec: the stream's msec_k neighbourhood at level 0 (None for msec_k = 0)."""
 
     def __init__(self, xyz, backbone_k, msec_k):
-        self.xyz = [xyz]
+        self.xyz, samples = [xyz], []
         for _ in range(len(ENCODER_CHANNELS) - 1):
             prev = self.xyz[-1]
             sample = ops.fps_dense(prev, prev.shape[1] // 2, start=0)
+            samples.append(global_rows(sample.unsqueeze(-1), prev.shape[1]).view(-1))
             self.xyz.append(torch.gather(prev, 1, sample.unsqueeze(-1).expand(-1, -1, 3)))
         rows0, _ = knn_rows(xyz, xyz, max(backbone_k, msec_k))
-        self.local = [neighbourhood(xyz, xyz, rows0[:, :min(backbone_k, rows0.shape[1])].contiguous())]
+        local = [rows0[:, :min(backbone_k, rows0.shape[1])].contiguous()]
+        local += [knn_rows(coarse, coarse, backbone_k)[0] for coarse in self.xyz[1:]]
+        self.local = [neighbourhood(level, level, rows) for level, rows in zip(self.xyz, local)]
         self.msec = neighbourhood(xyz, xyz, rows0[:, :min(msec_k, rows0.shape[1])].contiguous()) if msec_k else None
-        self.pooling, self.upsample = [], []
-        for dense, coarse in zip(self.xyz, self.xyz[1:]):
-            self.local.append(neighbourhood(coarse, coarse, knn_rows(coarse, coarse, backbone_k)[0]))
-            self.pooling.append(neighbourhood(coarse, dense, knn_rows(coarse, dense, backbone_k)[0]))
-            self.upsample.append(interpolation(dense, coarse))
+        # A sampled point is one of the dense points, so its neighbours among them are its row of the
+        # dense level's neighbourhood: gathered, not searched again (same rows, ties included).
+        self.pooling = [neighbourhood(coarse, dense, rows[sample])
+                        for dense, coarse, rows, sample in zip(self.xyz, self.xyz[1:], local, samples)]
+        self.upsample = [interpolation(dense, coarse) for dense, coarse in zip(self.xyz, self.xyz[1:])]
         self.to_dense = [None, self.upsample[0]] + [interpolation(xyz, c) for c in self.xyz[2:]]
 
 
