@@ -58,16 +58,17 @@ def time_call(fn, device="cpu", repeats=5, warmup=1, budget_s=None):
     return statistics.median(times)
 
 
-def write_profile(path, title, fn, device="cpu"):
+def write_profile(path, title, fn, device="cpu", trace=None):
     """`profile_table` of `fn` into `path` under `title`, once: a run that profiles its first
-    configuration leaves later ones alone."""
+    configuration leaves later ones alone. `trace`: also a Chrome trace of those calls there (the
+    timeline: gaps between kernels, overlap of the streams)."""
     if not path or os.path.exists(path):
         return
     with open(path, "w") as f:
-        f.write(f"{title}\n{profile_table(fn, device)}")
+        f.write(f"{title}\n{profile_table(fn, device, trace=trace)}")
 
 
-def profile_table(fn, device="cpu", steps=3, row_limit=30):
+def profile_table(fn, device="cpu", steps=3, row_limit=30, trace=None):
     """torch.profiler table of `steps` calls of `fn` (after one warm-up), by self time on the device:
     where the time of a benchmarked configuration goes, kernel by kernel."""
     from torch.profiler import ProfilerActivity, profile
@@ -79,6 +80,8 @@ def profile_table(fn, device="cpu", steps=3, row_limit=30):
             fn()
         if cuda:
             torch.cuda.synchronize()
+    if trace:
+        prof.export_chrome_trace(trace)
     sort_by = "self_cuda_time_total" if cuda else "self_cpu_time_total"
     averages = prof.key_averages()
     table = averages.table(sort_by=sort_by, row_limit=row_limit, max_name_column_width=70)

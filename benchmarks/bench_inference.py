@@ -193,6 +193,7 @@ def main(argv=None):
                         help="also time our backend with the network under torch.compile (compilation is warm-up)")
     parser.add_argument("--json", default=os.path.join(ROOT, "benchmarks", "results", "bench_inference.json"))
     parser.add_argument("--profile", metavar="FILE", help="write a kernel-by-kernel profile of the first native run")
+    parser.add_argument("--trace", metavar="FILE", help="with --profile: a Chrome trace of the profiled calls too")
     parser.add_argument("--cover-candidates", nargs="+", metavar="FIRST:MAX", default=[],
                         help="also time the patch cover alone and end to end (last --d-fused, first precision) "
                              "with these candidate counts, and with patch_cover's defaults")
@@ -230,7 +231,8 @@ def main(argv=None):
                 if backend == "native" and not compiled:
                     write_profile(args.profile, f"estimate_normals d_fused={d} {precision}, {len(points)} points",
                                   lambda: estimate_normals(points, model=model, device=device, precision=precision,
-                                                           progress=False, batch_size=args.batch_size), device)
+                                                           progress=False, batch_size=args.batch_size), device,
+                                  trace=args.trace)
                 warmup = max(min(args.warmup, repeats), 1 if compiled else 0)  # compiling is warm-up
                 with ops.use_backend(backend):
                     total, stages, _ = time_config(points, model, device, precision, args.batch_size, warmup,

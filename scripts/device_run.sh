@@ -126,9 +126,11 @@ bench_inference_in() {
   (cd "$dir" && PYTHONPATH=$dir python benchmarks/bench_inference.py --device cuda --d-fused ${INFER_WIDTHS:-256 512 1024} \
      --backends native --repeats 5 ${INFER_ARGS:-} --json "$LOGS/$name.json" "$@")
 }
-# INFER_TAG names a second run's files in the same call (bench_inference$INFER_TAG.json, its profile).
+# INFER_TAG names a second run's files in the same call (bench_inference$INFER_TAG.json, its profile);
+# INFER_TRACE=1 adds the profiled calls' Chrome trace.
 step_bench-infer() {
-  bench_inference_in "$PWD" "bench_inference${INFER_TAG:-}" --profile "$LOGS/profile_inference${INFER_TAG:-}.txt"
+  bench_inference_in "$PWD" "bench_inference${INFER_TAG:-}" --profile "$LOGS/profile_inference${INFER_TAG:-}.txt" \
+    ${INFER_TRACE:+--trace "$LOGS/trace_inference${INFER_TAG:-}.json"}
 }
 # The same benchmark on a copy of the tree with the files under BASELINE (default .carry/baseline/,
 # repository paths) in place of the working tree's: an A/B of a Python change in one call, on one
