@@ -203,17 +203,20 @@ __global__ void __launch_bounds__(kThreads) gather_offset_linear_kernel(
   }
 }
 
-// grad_offset[s, d] = <grad_out[s], wt[d]> on valid slots (0 elsewhere): one warp per slot.
+// grad_offset[s, d] = <grad_out[s], wt[d]> on valid slots (0 elsewhere): `group` lanes per slot (its
+// packs rounded up to a power of two, at most 32), 32 / group slots a warp: with one warp per slot,
+// rows of 8 or 16 packs (C = 64) left most lanes idle.
 template <typename T, int VEC>
 __global__ void __launch_bounds__(kThreads) offset_grad_kernel(
     const T* __restrict__ grad_out, const int64_t* __restrict__ idx, const T* __restrict__ wt,
-    T* __restrict__ grad_offset, int64_t slots, int64_t packs) {
+    T* __restrict__ grad_offset, int64_t slots, int64_t packs, int group) {
   using acc_t = at::opmath_type<T>;
-  const int lane = threadIdx.x % 32;
-  MSECNET_FOR_WARP_ITEMS(s, slots) {
+  const int lane = threadIdx.x % 32, sub = lane % group, per_warp = 32 / group;
+  MSECNET_FOR_WARP_ITEMS(first, (slots + per_warp - 1) / per_warp) {
+    const int64_t s = first * per_warp + lane / group;
     acc_t d0 = 0, d1 = 0, d2 = 0;
-    if (idx[s] >= 0) {
-      for (int64_t pack = lane; pack < packs; pack += 32) {
+    if (s < slots && idx[s] >= 0) {
+      for (int64_t pack = sub; pack < packs; pack += group) {
         const Pack<T, VEC> gv = load_pack<T, VEC>(grad_out + s * packs * VEC, pack);
         const Pack<T, VEC> w0 = load_pack<T, VEC>(wt, pack), w1 = load_pack<T, VEC>(wt + packs * VEC, pack),
                            w2 = load_pack<T, VEC>(wt + 2 * packs * VEC, pack);
@@ -225,11 +228,11 @@ __global__ void __launch_bounds__(kThreads) offset_grad_kernel(
           d2 += gval * static_cast<acc_t>(w2.v[e]);
         }
       }
-      d0 = warp_sum(d0);
-      d1 = warp_sum(d1);
-      d2 = warp_sum(d2);
     }
-    if (lane == 0) {
+    d0 = warp_sum(d0, group);  // outside the branch: every lane of the warp shuffles
+    d1 = warp_sum(d1, group);
+    d2 = warp_sum(d2, group);
+    if (sub == 0 && s < slots) {
       grad_offset[s * 3] = static_cast<T>(d0);
       grad_offset[s * 3 + 1] = static_cast<T>(d1);
       grad_offset[s * 3 + 2] = static_cast<T>(d2);
@@ -428,8 +431,10 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> gather_offset_linear_backward_cud
     at::Tensor partial = at::empty({chunks, 3, C}, grad_out.options().dtype(c10::CppTypeToScalarType<acc_t>::value));
     with_pack_width<scalar_t>(packs_fit<scalar_t>(C, {G, W}), [&](auto width) {
       constexpr int VEC = decltype(width)::value;
-      offset_grad_kernel<scalar_t, VEC><<<warp_blocks(slots), kThreads, 0, stream>>>(
-          G, I, W, grad_offset.mutable_data_ptr<scalar_t>(), slots, C / VEC);
+      int group = 1;
+      while (group < C / VEC && group < 32) group *= 2;
+      offset_grad_kernel<scalar_t, VEC><<<warp_blocks((slots * group + 31) / 32), kThreads, 0, stream>>>(
+          G, I, W, grad_offset.mutable_data_ptr<scalar_t>(), slots, C / VEC, group);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
       weight_grad_partial_kernel<scalar_t, VEC><<<static_cast<unsigned>(chunks), row_tiles(1, C / VEC).block, 0, stream>>>(
           G, I, offset.const_data_ptr<scalar_t>(), partial.mutable_data_ptr<acc_t>(), slots, C / VEC, chunk);
