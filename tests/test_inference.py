@@ -3,6 +3,9 @@ sequential definition, and estimate_normals / `msecnet predict` behave (types, d
 files). Small clouds and patches keep it fast on the CPU; the pipeline does not depend on the sizes."""
 import copy
 import math
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -463,3 +466,15 @@ def test_cli_predict_never_overwrites_the_input(weights_file, tmp_path, capsys):
     np.save(other, np.zeros((3, 3)))
     assert cli_main(["predict", source, "-o", other, "--weights", weights_file]) == 2
     assert "already exists" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("preset,expected", [(None, "1"), ("0", "0")])
+def test_import_turns_on_huge_pages_for_cpu_tensors_unless_told(preset, expected):
+    """`import msecnet` before torch sets THP_MEM_ALLOC_ENABLE (CPU inference page faults) and leaves
+    a value the caller chose alone."""
+    env = {k: v for k, v in os.environ.items() if k != "THP_MEM_ALLOC_ENABLE"}
+    if preset is not None:
+        env["THP_MEM_ALLOC_ENABLE"] = preset
+    out = subprocess.run([sys.executable, "-c", "import msecnet, os; print(os.environ['THP_MEM_ALLOC_ENABLE'])"],
+                         env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == expected
