@@ -31,7 +31,7 @@ from _timing import backend_variants, time_call, variant_label, write_profile  #
 
 from msecnet import io, ops
 from msecnet.inference import PRECISIONS, estimate_normals, graphs, patch_cover
-from msecnet.inference.estimate import centred
+from msecnet.inference.estimate import centred, default_batch_size
 from msecnet.model import MSECNet
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -182,7 +182,7 @@ def main(argv=None):
     parser.add_argument("--precisions", nargs="+", choices=sorted(PRECISIONS), default=None,
                         help="default: all four on CUDA, fp32 on the CPU")
     parser.add_argument("--backends", nargs="+", choices=("native", "reference"), default=["native", "reference"])
-    parser.add_argument("--batch-size", type=int, default=128)
+    parser.add_argument("--batch-size", type=int, default=None, help="default: estimate_normals' (128 on CUDA, 16 on the CPU)")
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--reference-repeats", type=int, default=3, help="repeats on the (slow) reference ops")
@@ -214,6 +214,7 @@ def main(argv=None):
     print(f"cloud: {source} ({len(points)} points); device: {card}; backends: {backends}"
           + (f" (no kernels for {skipped} in this build)" if skipped else ""), file=sys.stderr)
 
+    args.batch_size = args.batch_size or default_batch_size(device)
     results = {"cloud": source, "points": len(points), "device": card, "batch_size": args.batch_size,
                "torch": torch.__version__, "skipped_backends": skipped,
                "file_io": file_io_seconds(path, points, max(1, args.repeats)), "runs": []}

@@ -67,8 +67,9 @@ def add_commands(subparsers):
     add_method_arguments(p)
     p.add_argument("--precision", choices=sorted(PRECISIONS), default="fp32",
                    help="msecnet compute precision: fp32 (default), tf32, bf16 or fp16 (the last two on CUDA only)")
-    p.add_argument("--batch-size", type=int, default=128,
-                   help="patches per forward pass (default 128); lower it if the GPU runs out of memory")
+    p.add_argument("--batch-size", type=int, default=None,
+                   help="patches per forward pass (default 128 on CUDA, 16 on the CPU); lower it if the GPU "
+                        "runs out of memory")
     p.add_argument("--merge", choices=sorted(MERGES), default="ema",
                    help="how a point's predictions from overlapping patches combine: ema (the authors' sign-"
                         "aligned moving average, default) or mean (the paper's sign-aligned mean)")

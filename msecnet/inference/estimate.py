@@ -27,9 +27,14 @@ _SHOW_BAR_FROM = 20  # batches; shorter runs finish before a bar is worth drawin
 # A smooth surface's cover puts each point in about 2.5-3 patches: the expected number of patches
 # (known only once the cover is done) for the progress bar and the CUDA-graph decision.
 _PATCHES_PER_POINT = 2.5
+# Patches per forward pass unless the caller says: wide batches keep the GPU busy; on the CPU a batch
+# of 16 keeps each layer's output small enough to come back from the heap, where a batch of 128 maps
+# fresh memory for every layer and page-faults through it (17.0 against 21.6 s for 100 000 points at
+# d_fused 256 on the 2-core machine, RESULTS.md).
+_DEFAULT_BATCH_SIZE = {"cuda": 128, "cpu": 16}
 
 
-def estimate_normals(points, model=None, device=None, precision="fp32", batch_size=128, merge="ema",
+def estimate_normals(points, model=None, device=None, precision="fp32", batch_size=None, merge="ema",
                      seed=0, progress=None, oriented=False, viewpoint=None, patch_size=PATCH_SIZE,
                      cuda_graphs=None, compile=False, cover_candidates=None, timings=None):
     """Unit normals (n, 3) of a point cloud, in the caller's type: a numpy array in gives a numpy
@@ -43,7 +48,8 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
         device for a CUDA tensor, else CUDA when available, else the CPU.
     precision: "fp32" (strict float32), "tf32" (TF32 matmuls on CUDA; same as fp32 on the CPU),
         "bf16" or "fp16" (autocast, CUDA only). Cover and merge always run in float32.
-    batch_size: patches per forward pass (bounds GPU memory: ~1.5 GB at d_fused=1024 in fp32 for 128).
+    batch_size: patches per forward pass (bounds GPU memory: ~1.5 GB at d_fused=1024 in fp32 for 128);
+        None = `default_batch_size(device)`: 128 on CUDA, 16 on the CPU.
     merge: "ema" (the authors' sign-aligned moving average, default) or "mean" (the paper's
         sign-aligned mean).
     seed: seeds the cover's tie-breaker; a seed, precision and device give identical results.
@@ -68,11 +74,12 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
         raise ValueError(f"unknown precision {precision!r}; choose one of {sorted(PRECISIONS)}")
     if merge not in MERGES:
         raise ValueError(f"unknown merge {merge!r}; choose one of {sorted(MERGES)}")
-    if not isinstance(batch_size, int) or batch_size < 1:
-        raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+    if batch_size is not None and (not isinstance(batch_size, int) or batch_size < 1):
+        raise ValueError(f"batch_size must be a positive integer or None, got {batch_size!r}")
     if cover_candidates is not None and len(tuple(cover_candidates)) != 2:
         raise ValueError(f"cover_candidates must be a pair (first, max) of positive integers, got {cover_candidates!r}")
     device = _resolve_device(device, model, tensor)
+    batch_size = batch_size or default_batch_size(device)
     if PRECISIONS[precision] is not None and device.type != "cuda":
         raise ValueError(f"precision {precision!r} needs a CUDA device; on the CPU use fp32")
     if model is None:
@@ -234,6 +241,11 @@ def _check_points(points, patch_size):
         raise ValueError(f"the cloud has {points.shape[0]} points but MSECNet needs at least {patch_size} "
                          f"(one patch); use a classical estimator for tiny clouds (msecnet predict "
                          f"--method pca) or a denser sampling")
+
+
+def default_batch_size(device):
+    """Patches per forward pass that `estimate_normals` takes on `device` when not told."""
+    return _DEFAULT_BATCH_SIZE.get(torch.device(device).type, _DEFAULT_BATCH_SIZE["cuda"])
 
 
 def _resolve_device(device, model, points):
