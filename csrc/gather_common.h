@@ -32,12 +32,14 @@ inline void check_like(const at::Tensor& t, const char* name, const at::Tensor& 
 
 // Every entry of idx must be -1 (no neighbour) or a row in [0, num_rows). Checked here on the CPU;
 // CUDA kernels check it with a device-side assert, as a host-side check would need a sync.
-inline void check_index_range(const at::Tensor& idx, int64_t num_rows, const char* name = "idx") {
+// Entries must be rows 0..num_rows-1, or -1 (no row) where allow_none.
+inline void check_index_range(const at::Tensor& idx, int64_t num_rows, const char* name = "idx",
+                              bool allow_none = true) {
   if (!idx.is_cpu() || idx.numel() == 0) return;
   auto [lo, hi] = at::aminmax(idx);
   const int64_t lo_v = lo.item<int64_t>(), hi_v = hi.item<int64_t>();
-  MSECNET_CHECK(lo_v >= -1 && hi_v < num_rows, name, " holds indices in [", lo_v, ", ", hi_v,
-                "] but valid entries are -1 (none) or rows 0..", num_rows - 1);
+  MSECNET_CHECK(lo_v >= (allow_none ? -1 : 0) && hi_v < num_rows, name, " holds indices in [", lo_v, ", ", hi_v,
+                "] but valid entries are ", allow_none ? "-1 (none) or " : "", "rows 0..", num_rows - 1);
 }
 
 struct InverseMap {

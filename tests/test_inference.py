@@ -173,9 +173,9 @@ def test_merge_fold_kernel_equals_its_reference_bit_for_bit(decay, gain, seed, d
     with pytest.raises(RuntimeError, match="a row per entry of rows"):
         ops._lib.ops().merge_fold(pred, rows, vectors[:-1], decay, gain)
     if device.type == "cpu":  # on CUDA the rows are the caller's contract (the cover's own rows)
-        with pytest.raises(RuntimeError, match=r"rows holds points in \[2, 5\]"):
+        with pytest.raises(RuntimeError, match=r"rows holds indices in \[2, 5\] but valid entries are rows 0\.\.3"):
             ops._lib.ops().merge_fold(pred, rows + 2, vectors, decay, gain)
-        with pytest.raises(RuntimeError, match=r"rows holds points in \[-1, 3\]"):
+        with pytest.raises(RuntimeError, match=r"rows holds indices in \[-1, 3\] but valid entries are rows 0\.\.3"):
             ops._lib.ops().merge_fold(pred, torch.tensor([-1, 3, 3]), vectors, decay, gain)
 
 

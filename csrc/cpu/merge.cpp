@@ -13,11 +13,7 @@ at::Tensor merge_fold_cpu(const at::Tensor& pred, const at::Tensor& rows, const 
                           double gain) {
   check_merge_fold(pred, rows, vectors);
   const int64_t n = pred.size(0);
-  if (rows.numel()) {
-    auto [lo, hi] = at::aminmax(rows);
-    MSECNET_CHECK(lo.item<int64_t>() >= 0 && hi.item<int64_t>() < n, "rows holds points in [", lo.item<int64_t>(),
-                  ", ", hi.item<int64_t>(), "] but pred has rows 0..", n - 1);
-  }
+  check_index_range(rows, n, "rows", /*allow_none=*/false);  // every entry is a point of the cloud
   at::Tensor out = pred.clone();
   if (rows.numel() == 0) return out;
   const InverseMap inv = inverse_map(rows, n);
