@@ -150,10 +150,11 @@ class _PatchQueue:
         while need:
             part = self.parts[0]
             n = min(need, part.idx.shape[0])
-            taken.append(part if n == part.idx.shape[0] else _slice(part, 0, n))
-            self.parts[0] = _slice(part, n, part.idx.shape[0])
-            if self.parts[0].idx.shape[0] == 0:
-                self.parts.pop(0)
+            if n == part.idx.shape[0]:
+                taken.append(self.parts.pop(0))
+            else:
+                taken.append(_slice(part, 0, n))
+                self.parts[0] = _slice(part, n, part.idx.shape[0])
             need -= n
             self.size -= n
         if len(taken) == 1:
