@@ -14,7 +14,8 @@ export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD MSECNET_SHARED=$PWD/.carry/shared
 log() { echo "== $(date +%T) $*"; }
 STARTED=$(date +%s)
 # What travels in .carry/ is xz-compressed (the working tree that travels is limited to 64 MiB).
-for a in .carry/*.tar.xz; do [ -f "$a" ] && tar xJf "$a" -C .carry; done
+# (base.tar.xz is a whole tree for build-base, unpacked there only.)
+for a in .carry/*.tar.xz; do [ -f "$a" ] && [ "$a" != .carry/base.tar.xz ] && tar xJf "$a" -C .carry; done
 
 step_build() {
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
