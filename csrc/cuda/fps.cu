@@ -22,8 +22,10 @@
 #include <cooperative_groups.h>
 #include <torch/library.h>
 
+#include <array>
 #include <climits>
 #include <limits>
+#include <tuple>
 #include <type_traits>
 
 #include "common.h"
@@ -187,7 +189,11 @@ __global__ void __launch_bounds__(THREADS)
     acc_t cx, cy, cz, bd;
     pts.coords(cur, resident.x, resident.y, resident.z, cx, cy, cz);
     pts.fold(cx, cy, cz, bd, cur);
-    block_argmax<acc_t, WARPS>(bd, cur, red_d, red_i, r & 1);
+    if constexpr (WARPS == 1) {
+      warp_argmax(bd, cur);  // a segment per warp: no barrier at all in a round
+    } else {
+      block_argmax<acc_t, WARPS>(bd, cur, red_d, red_i, r & 1);
+    }
   }
 }
 
@@ -267,10 +273,6 @@ __global__ void __launch_bounds__(THREADS)
 #endif
 }
 
-struct Config {
-  int threads, ppt;
-};
-
 template <typename scalar_t, typename acc_t, int THREADS, int PPT>
 void launch(const at::Tensor& points, const at::Tensor& offsets, const at::Tensor& sample_offsets,
             int64_t total_samples, int64_t start, at::Tensor& scratch, at::Tensor& out, cudaStream_t stream) {
@@ -330,11 +332,18 @@ bool launch_cluster(const at::Tensor& points, const at::Tensor& offsets, const a
   return false;
 }
 
-// Register capacities, smallest first; the launch takes the first that holds the mean segment.
-// float64 stops at {512, 4}: the 1024-thread variants spill (64-register limit).
-constexpr Config kConfigs[] = {{64, 2}, {128, 2}, {256, 2}, {256, 4}, {512, 4}, {1024, 4}, {1024, 8}};
+// One-block register capacities (threads, rows per thread), smallest first; the launch takes the first
+// that holds the mean segment. Segments of up to 1024 rows get one warp each: a round is then a warp
+// argmax with no barrier, about three times shorter than a block's. float64 stops at {512, 4}, and
+// at 16 rows a lane for one warp: the larger variants spill (their registers hold 4 values a row).
+template <int T, int P>
+struct Config {
+  static constexpr int threads = T, ppt = P, capacity = T * P;
+};
 template <typename acc_t>
-constexpr int kLastConfig = sizeof(acc_t) == 8 ? 4 : 6;
+using Configs = std::conditional_t<sizeof(acc_t) == 8, std::tuple<Config<32, 8>, Config<32, 16>, Config<512, 4>>,
+                                   std::tuple<Config<32, 8>, Config<32, 16>, Config<32, 32>, Config<512, 4>,
+                                              Config<1024, 4>, Config<1024, 8>>>;
 
 template <typename scalar_t>
 void dispatch(const at::Tensor& points, const at::Tensor& offsets, const at::Tensor& sample_offsets,
@@ -346,13 +355,6 @@ void dispatch(const at::Tensor& points, const at::Tensor& offsets, const at::Ten
   C10_CUDA_CHECK(cudaGetDevice(&device));
   C10_CUDA_CHECK(cudaDeviceGetAttribute(&smem_optin, cudaDevAttrMaxSharedMemoryPerBlockOptin, device));
   const int reserved = 2 * 32 * (sizeof(acc_t) + sizeof(int)) + 1024;  // static shared memory, with slack
-  int pick = 0;
-  for (int c = 0; c <= kLastConfig<acc_t>; ++c) {
-    const int64_t cap = int64_t(kConfigs[c].threads) * kConfigs[c].ppt;
-    if (3 * sizeof(acc_t) * cap + reserved > static_cast<size_t>(smem_optin)) break;
-    pick = c;
-    if (cap >= mean_size) break;
-  }
   at::Tensor scratch = at::empty({points.size(0)}, points.options().dtype(c10::CppTypeToScalarType<acc_t>::value));
   cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
   constexpr int64_t kBlockCap = 1024 * 8;  // the largest one-block config
@@ -361,21 +363,22 @@ void dispatch(const at::Tensor& points, const at::Tensor& offsets, const at::Ten
                                                            scratch, out, stream))
       return;
   }
-  switch (pick) {
-#define MSECNET_FPS_CASE(c, T, P) \
-  case c: launch<scalar_t, acc_t, T, P>(points, offsets, sample_offsets, total_samples, start, scratch, out, stream); break;
-    MSECNET_FPS_CASE(0, 64, 2)
-    MSECNET_FPS_CASE(1, 128, 2)
-    MSECNET_FPS_CASE(2, 256, 2)
-    MSECNET_FPS_CASE(3, 256, 4)
-    MSECNET_FPS_CASE(4, 512, 4)
-#undef MSECNET_FPS_CASE
-    default:
-      if constexpr (kLastConfig<acc_t> == 6) {
-        if (pick == 5) launch<scalar_t, acc_t, 1024, 4>(points, offsets, sample_offsets, total_samples, start, scratch, out, stream);
-        else launch<scalar_t, acc_t, 1024, 8>(points, offsets, sample_offsets, total_samples, start, scratch, out, stream);
-      }
+  // The first config that holds the mean segment, else the largest that shared memory allows.
+  constexpr auto capacities = std::apply([](auto... c) { return std::array<int, sizeof...(c)>{c.capacity...}; },
+                                         Configs<acc_t>{});
+  size_t pick = 0;
+  for (size_t c = 0; c < capacities.size(); ++c) {
+    if (3 * sizeof(acc_t) * capacities[c] + reserved > static_cast<size_t>(smem_optin)) break;
+    pick = c;
+    if (capacities[c] >= mean_size) break;
   }
+  std::apply([&](auto... configs) {
+    size_t c = 0;
+    ((c++ == pick ? launch<scalar_t, acc_t, decltype(configs)::threads, decltype(configs)::ppt>(
+                        points, offsets, sample_offsets, total_samples, start, scratch, out, stream)
+                  : void()),
+     ...);
+  }, Configs<acc_t>{});
 }
 
 at::Tensor fps_cuda(const at::Tensor& points, const at::Tensor& offsets, const at::Tensor& sample_offsets,
