@@ -45,8 +45,21 @@ __device__ __forceinline__ double sq_dist_rn(double dx, double dy, double dz) {
 template <typename acc_t>
 __device__ __forceinline__ acc_t min_of(acc_t running, acc_t d) { return d < running ? d : running; }
 
+// Warp-wide argmax of (d, i), ties to the lowest i. Distances are >= 0, or -1 for a thread with no
+// row. For fp32 on sm_80+ it is two warp reductions instead of five shuffle rounds (a round of FPS
+// is mostly this latency): as unsigned bits, non-negative floats order like their values; -1 maps
+// to 0, where a real row of distance 0 still wins on its lower index.
 template <typename acc_t>
 __device__ __forceinline__ void warp_argmax(acc_t& d, int& i) {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
+  if constexpr (std::is_same_v<acc_t, float>) {
+    const unsigned bits = d > 0.f ? __float_as_uint(d) : 0u;
+    const unsigned best = __reduce_max_sync(0xffffffffu, bits);
+    i = static_cast<int>(__reduce_min_sync(0xffffffffu, bits == best ? static_cast<unsigned>(i) : UINT_MAX));
+    d = __uint_as_float(best);
+    return;
+  }
+#endif
 #pragma unroll
   for (int offset = 16; offset > 0; offset /= 2) {
     const acc_t od = __shfl_xor_sync(0xffffffffu, d, offset);
