@@ -2,16 +2,30 @@
 
 The CPU kernels are always built. The CUDA kernels are added when torch is a CUDA build and a CUDA
 toolkit is found, unless ``MSECNET_FORCE_CPU=1``. ``TORCH_CUDA_ARCH_LIST`` picks the GPU targets
-(default below: Volta to Hopper, PTX for newer cards).
+(default: Volta, or Turing from CUDA 13 on, which dropped Volta, to Hopper, PTX for newer cards).
 """
 import glob
 import os
+import re
+import subprocess
 
 from setuptools import find_packages, setup
 from torch.utils import cpp_extension
 
 ROOT = os.path.dirname(os.path.abspath(__file__))
-DEFAULT_CUDA_ARCHS = "7.0;7.5;8.0;8.6;8.9;9.0+PTX"
+
+
+def default_cuda_archs():
+    """The GPU targets when TORCH_CUDA_ARCH_LIST is unset: those the toolkit's nvcc builds."""
+    try:
+        out = subprocess.run([os.path.join(cpp_extension.CUDA_HOME, "bin", "nvcc"), "--version"],
+                             capture_output=True, text=True, check=True).stdout
+        major = int(re.search(r"release (\d+)\.", out).group(1))
+    except (OSError, subprocess.CalledProcessError, AttributeError):  # no nvcc to ask: torch's CUDA
+        import torch
+
+        major = int(torch.version.cuda.split(".")[0])
+    return ("7.0;" if major < 13 else "") + "7.5;8.0;8.6;8.9;9.0+PTX"
 
 
 def want_cuda():
@@ -27,7 +41,7 @@ def extension():
     cxx = ["-O3", "-g0", "-fopenmp"]
     macros = []
     if want_cuda():
-        os.environ.setdefault("TORCH_CUDA_ARCH_LIST", DEFAULT_CUDA_ARCHS)
+        os.environ.setdefault("TORCH_CUDA_ARCH_LIST", default_cuda_archs())
         sources += sorted(glob.glob("csrc/cuda/*.cu"))
         macros.append(("MSECNET_WITH_CUDA", None))
         return cpp_extension.CUDAExtension(
