@@ -2,7 +2,7 @@
 
 The CPU kernels are always built. The CUDA kernels are added when torch is a CUDA build and a CUDA
 toolkit is found, unless ``MSECNET_FORCE_CPU=1``. ``TORCH_CUDA_ARCH_LIST`` picks the GPU targets
-(default: Volta, or Turing from CUDA 13 on, which dropped Volta, to Hopper, PTX for newer cards).
+(default: Volta to Hopper, PTX for newer cards; from Turing with CUDA 13, which dropped Volta).
 """
 import glob
 import os
@@ -41,7 +41,8 @@ def extension():
     cxx = ["-O3", "-g0", "-fopenmp"]
     macros = []
     if want_cuda():
-        os.environ.setdefault("TORCH_CUDA_ARCH_LIST", default_cuda_archs())
+        if "TORCH_CUDA_ARCH_LIST" not in os.environ:  # asks nvcc only when the caller chose nothing
+            os.environ["TORCH_CUDA_ARCH_LIST"] = default_cuda_archs()
         sources += sorted(glob.glob("csrc/cuda/*.cu"))
         macros.append(("MSECNET_WITH_CUDA", None))
         return cpp_extension.CUDAExtension(
