@@ -191,6 +191,12 @@ def model_rows(b, device):
     b.row(f"gather_offset_linear {B * N}x16 C=64", "gather_offset_linear", gol, gol)
     b.row("  (fwd+bwd)", "gather_offset_linear_backward", fwd_bwd(gol, g, offset, weight),
           fwd_bwd(gol, g, offset, weight))
+    if device.type == "cuda":  # inference runs it in bf16, where the kernel's register use differs most
+        g16, offset16, weight16 = (t.detach().bfloat16().requires_grad_() for t in (g, offset, weight))
+        gol16 = lambda: ops.gather_offset_linear(g16, idx16s, offset16, weight16)
+        b.row(f"gather_offset_linear {B * N}x16 C=64 bf16", "gather_offset_linear", gol16, gol16)
+        b.row("  (fwd+bwd)", "gather_offset_linear_backward", fwd_bwd(gol16, g16, offset16, weight16),
+              fwd_bwd(gol16, g16, offset16, weight16))
 
 
 def _knn_peer_args(pts, k, device):
@@ -232,6 +238,19 @@ def cloud_rows(b, device, quick):
            400 / ref_q), f"{ref_q} queries x{400 // ref_q}",
           "knn" if device.type == "cpu" else "knn_t",
           (cloud_np, cloud_np[:400], 700) if device.type == "cpu" else (cloud[None], q[None], 700))
+
+
+def skewed_fps_rows(b, device):
+    """FPS over a batch of 200 small segments and one large one: a kernel that sizes its work from the
+    mean segment must not starve the large one."""
+    sizes = torch.tensor([64] * 200 + [20_000])
+    gen = torch.Generator().manual_seed(3)
+    pts = torch.rand(int(sizes.sum()), 3, generator=gen).to(device)
+    offsets = sizes.cumsum(0).to(torch.int32).to(device)
+    samples = (sizes // 2).cumsum(0).to(torch.int32).to(device)
+    total = int(samples[-1])
+    run = lambda: ops.fps(pts, offsets, samples, total_samples=total)
+    b.row("fps skewed batch 200x64 + 20000 -> half", "fps", run, run)
 
 
 def cover_rows(b):
@@ -296,6 +315,7 @@ def main(argv=None):
     print(HEADER)
     model_rows(bench, device)
     cloud_rows(bench, device, args.quick)
+    skewed_fps_rows(bench, device)
     cover_rows(bench)
     if args.json:
         with open(args.json, "w") as f:
