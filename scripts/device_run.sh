@@ -148,7 +148,7 @@ step_bench-infer-baseline() {
   rm -rf "$base" && mkdir -p "$base" && cp -r msecnet benchmarks "$base"/ && cp -r "$overlay"/. "$base"/
   bench_inference_in "$base" "bench_inference_$(basename "$overlay")"
 }
-# A/B of kernels: the tree of .carry/base.tar.xz (`git archive BASE | xz > .carry/base.tar.xz`) built in
+# A/B of kernels: the tree of .carry/base.tar.xz (`bash scripts/device_carry.sh BASE` makes it) built in
 # /tmp/msecnet_base beside the working tree (build-base, after build), then timed by bench-infer-base
 # and bench-ops-base in the same call.
 BASE_TREE=/tmp/msecnet_base
