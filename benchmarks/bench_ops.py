@@ -246,9 +246,9 @@ def skewed_fps_rows(b, device):
     sizes = torch.tensor([64] * 200 + [20_000])
     gen = torch.Generator().manual_seed(3)
     pts = torch.rand(int(sizes.sum()), 3, generator=gen).to(device)
-    offsets = sizes.cumsum(0).to(torch.int32).to(device)
-    samples = (sizes // 2).cumsum(0).to(torch.int32).to(device)
-    total = int(samples[-1])
+    half = sizes // 2
+    offsets, samples = _checks.segment_offsets(sizes, device), _checks.segment_offsets(half, device)
+    total = int(half.sum())
     run = lambda: ops.fps(pts, offsets, samples, total_samples=total)
     b.row("fps skewed batch 200x64 + 20000 -> half", "fps", run, run)
 

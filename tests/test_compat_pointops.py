@@ -7,6 +7,7 @@ import torch
 
 import msecnet.ops as mops
 from msecnet.compat import pointops
+from msecnet.ops._checks import segment_offsets
 
 SIZES, SAMPLES, NSAMPLE, C = (40, 25, 13), (20, 12, 6), 16, 5
 
@@ -18,8 +19,6 @@ def _search_backend(device):
     return contextlib.nullcontext() if native else mops.use_backend("reference")
 
 
-def _offsets(sizes, device):
-    return torch.tensor(sizes, device=device).cumsum(0).int()
 
 
 def _knn_plain(k, xyz, new_xyz, offset, new_offset):
@@ -65,7 +64,7 @@ def _plain_fps(xyz, offset, new_offset):
 def test_point_transformer_block_matches_plain_torch(device, seed):
     xyz = torch.rand(sum(SIZES), 3, device=device)
     feat = torch.randn(sum(SIZES), C, device=device)
-    offset, new_offset = _offsets(SIZES, device), _offsets(SAMPLES, device)
+    offset, new_offset = segment_offsets(SIZES, device), segment_offsets(SAMPLES, device)
     mlp = torch.nn.Sequential(torch.nn.Linear(3 + C, 8), torch.nn.ReLU()).to(device)
     ours = {"fps": pointops.furthestsampling, "group": pointops.queryandgroup, "interp": pointops.interpolation}
     plain = {"fps": _plain_fps, "group": _plain_group, "interp": _plain_interp}
@@ -83,9 +82,9 @@ def test_point_transformer_block_matches_plain_torch(device, seed):
 
 def test_quirks_int32_and_short_segment_fill(device, seed):
     xyz = torch.rand(sum(SIZES), 3, device=device)
-    offset = _offsets(SIZES, device)
+    offset = segment_offsets(SIZES, device)
     with _search_backend(device):
-        idx = pointops.furthestsampling(xyz, offset, _offsets(SAMPLES, device))
+        idx = pointops.furthestsampling(xyz, offset, segment_offsets(SAMPLES, device))
         assert idx.dtype == torch.int32
         assert idx[0] == 0 and idx[SAMPLES[0]] == SIZES[0]  # each segment starts at its first point
         nbr, dist = pointops.knnquery(NSAMPLE, xyz, None, offset, offset)
@@ -103,7 +102,7 @@ def test_quirks_int32_and_short_segment_fill(device, seed):
 def test_grouping_without_xyz_and_backward(device, seed):
     xyz = torch.rand(sum(SIZES), 3, device=device)
     feat = torch.randn(sum(SIZES), C, device=device, dtype=torch.float64, requires_grad=True)
-    offset = _offsets(SIZES, device)
+    offset = segment_offsets(SIZES, device)
     with _search_backend(device):
         grouped = pointops.queryandgroup(4, xyz, xyz, feat, None, offset, offset, use_xyz=False)
         nbr, _ = pointops.knnquery(4, xyz, xyz, offset, offset)

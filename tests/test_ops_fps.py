@@ -4,14 +4,12 @@ import pytest
 import torch
 
 from msecnet.ops import fps, fps_dense, fps_reference, has_cuda_kernels
-
-def _offsets(sizes, device):
-    return torch.tensor(sizes, dtype=torch.int64).cumsum(0).to(torch.int32).to(device)
+from msecnet.ops._checks import segment_offsets
 
 
 def _packed(sizes, counts, device, dtype=torch.float32, scale=1.0):
     points = (torch.rand(sum(sizes), 3, dtype=torch.float64) * scale).to(dtype).to(device)
-    return points, _offsets(sizes, device), _offsets(counts, device)
+    return points, segment_offsets(sizes, device), segment_offsets(counts, device)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -21,7 +19,7 @@ def test_packed_equals_reference(device, seed, dtype):
     points, off, soff = _packed(sizes, counts, device, dtype)
     for start in (0, 1):
         s_counts = [c if s > start else 0 for s, c in zip(sizes, counts)]
-        soff = _offsets(s_counts, device)
+        soff = segment_offsets(s_counts, device)
         got = fps(points, off, soff, start=start)
         assert got.dtype == torch.int64 and got.device == points.device
         assert torch.equal(got.cpu(), fps_reference(points.cpu(), off.cpu(), soff.cpu(), start))
@@ -42,22 +40,22 @@ def test_duplicates_and_ties(device, seed):
     # Points on a coarse grid with many exact copies: distances tie all the time.
     grid = torch.randint(0, 4, (500, 3)).to(torch.float32)
     grid[100:200] = grid[0]
-    off, soff = _offsets([500], device), _offsets([500], device)
+    off, soff = segment_offsets([500], device), segment_offsets([500], device)
     got = fps(grid.to(device), off, soff)
     assert torch.equal(got.cpu(), fps_reference(grid, off.cpu(), soff.cpu()))
     lattice = torch.randint(0, 12, (6000, 3)).to(torch.float32)  # large enough for the CPU bucket tree
-    got = fps(lattice.to(device), _offsets([6000], device), _offsets([700], device), start=2)
+    got = fps(lattice.to(device), segment_offsets([6000], device), segment_offsets([700], device), start=2)
     assert torch.equal(got.cpu(), _fps_vectorised(lattice, 700, start=2))
     same = torch.zeros(9, 3, device=device)  # all identical: every distance is 0, lowest index wins
-    got = fps(same, _offsets([9], device), _offsets([4], device), start=5)
+    got = fps(same, segment_offsets([9], device), segment_offsets([4], device), start=5)
     assert got.tolist() == [5, 0, 0, 0]
 
 
 def test_single_points_and_empty(device):
     points = torch.arange(12, dtype=torch.float32, device=device).view(4, 3)
-    got = fps(points, _offsets([1, 1, 0, 2], device), _offsets([1, 0, 0, 2], device))
+    got = fps(points, segment_offsets([1, 1, 0, 2], device), segment_offsets([1, 0, 0, 2], device))
     assert got.tolist() == [0, 2, 3]
-    empty = fps(points[:0], _offsets([], device), _offsets([], device))
+    empty = fps(points[:0], segment_offsets([], device), segment_offsets([], device))
     assert empty.shape == (0,) and empty.dtype == torch.int64
     assert fps_dense(points.view(1, 4, 3), 0).shape == (1, 0)
 
@@ -71,7 +69,7 @@ def test_large_cloud_bucket_path(device, seed):
     flat = torch.rand(1000, 3) * torch.tensor([5.0, 5.0, 0.0])
     points = torch.cat([blob, shell, flat])[torch.randperm(n)]
     want = _fps_vectorised(points, m, start=3)
-    got = fps(points.to(device), _offsets([n], device), _offsets([m], device), start=3)
+    got = fps(points.to(device), segment_offsets([n], device), segment_offsets([m], device), start=3)
     assert torch.equal(got.cpu(), want)
 
 
@@ -116,7 +114,7 @@ def test_cuda_unmet_requests_get_minus_one_rows(seed):
     if not (torch.cuda.is_available() and has_cuda_kernels()):
         pytest.skip("needs a GPU and the CUDA kernels")
     points, off, _ = _packed([20000, 20000], [1, 1], "cpu")
-    soff = _offsets([100, 30000], "cpu")
+    soff = segment_offsets([100, 30000], "cpu")
     got = fps(points.cuda(), off.cuda(), soff.cuda(), start=0, total_samples=30100).cpu()
     want = fps(points[:20000], off[:1], soff[:1], start=0)
     assert torch.equal(got[:100], want)
@@ -152,7 +150,7 @@ def test_errors(device):
     with pytest.raises(TypeError, match="int32"):
         fps(points, off.long(), soff)
     with pytest.raises(ValueError, match="segment 1 has 10 points but 11"):  # checked where offsets are on the CPU
-        fps(points.cpu(), off.cpu(), _offsets([5, 11], "cpu"))
+        fps(points.cpu(), off.cpu(), segment_offsets([5, 11], "cpu"))
     with pytest.raises(ValueError, match="start=10 is outside"):
         fps(points.cpu(), off.cpu(), soff.cpu(), start=10)
     with pytest.raises(ValueError, match="num_samples must be in"):
@@ -169,7 +167,7 @@ def test_native_op_checks():
     points, off, soff = _packed([10, 10], [5, 5], "cpu")
     op = torch.ops.msecnet.fps
     with pytest.raises(RuntimeError, match="msecnet: segment 0 has 10 points but 12"):
-        op(points, off, _offsets([12, 0], "cpu"), 12, 0)
+        op(points, off, segment_offsets([12, 0], "cpu"), 12, 0)
     with pytest.raises(RuntimeError, match="msecnet: total_samples = 7 but sample_offsets"):
         op(points, off, soff, 7, 0)
     with pytest.raises(RuntimeError, match="msecnet: points must have shape"):

@@ -4,12 +4,9 @@ import pytest
 import torch
 
 from msecnet.ops import knn, knn_dense, knn_dense_rows, knn_reference
+from msecnet.ops._checks import segment_offsets
 
 CUDA_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
-
-
-def offsets_of(sizes, device):
-    return torch.tensor(sizes, dtype=torch.int64).cumsum(0).to(torch.int32).to(device)
 
 
 def assert_matches_reference(query, qoff, ref, roff, k):
@@ -23,7 +20,7 @@ def assert_matches_reference(query, qoff, ref, roff, k):
 
 
 def packed_cloud(sizes, device, dtype=torch.float32, scale=1.0):
-    return (torch.rand(sum(sizes), 3) * scale).to(device=device, dtype=dtype), offsets_of(sizes, device)
+    return (torch.rand(sum(sizes), 3) * scale).to(device=device, dtype=dtype), segment_offsets(sizes, device)
 
 
 # Segment sizes: empty, single point, shorter than most k, odd, the model's 700, and one past the
@@ -57,7 +54,7 @@ def test_other_queries_match_reference(device, seed, k):
 def test_duplicates_break_ties_to_lowest_index(device, seed, k):
     # Coordinates on a coarse lattice: many exact duplicates and equal distances.
     points = (torch.rand(6000, 3) * 6).floor().to(device) / 6
-    off = offsets_of([700, 5300], device)
+    off = segment_offsets([700, 5300], device)
     idx, dist = assert_matches_reference(points, off, points, off, k)
     assert (dist[:, 1:] >= dist[:, :-1]).all()
     same = dist[:, 1:] == dist[:, :-1]
@@ -85,9 +82,9 @@ def degenerate_clouds(n):
 def test_degenerate_clouds_on_grid_path(device, seed, case, k):
     n = 4500  # above both backends' brute-force limits
     points = degenerate_clouds(n)[case].to(device)
-    off = offsets_of([n], device)
+    off = segment_offsets([n], device)
     queries = points[torch.randperm(n, device=device)[:300]]
-    qoff = offsets_of([300], device)
+    qoff = segment_offsets([300], device)
     assert_matches_reference(queries, qoff, points, off, k)
 
 
@@ -95,15 +92,15 @@ def test_large_cloud_grid_path(device, seed):
     n = 60000
     points = torch.rand(n, 3, device=device)
     points[:, 2] *= 0.2  # anisotropic box
-    off = offsets_of([n], device)
+    off = segment_offsets([n], device)
     idx, dist = knn(points, off, points, off, 16)
     assert torch.equal(idx[:, 0], torch.arange(n, device=device))
     rows = torch.randperm(n, device=device)[:200]
-    want_idx, want_dist = knn_reference(points[rows], offsets_of([200], device), points, off, 16)
+    want_idx, want_dist = knn_reference(points[rows], segment_offsets([200], device), points, off, 16)
     assert torch.equal(idx[rows], want_idx) and torch.equal(dist[rows], want_dist)
     # Patch extraction: few queries, k = 700.
     centres = points[rows[:50]]
-    assert_matches_reference(centres, offsets_of([50], device), points, off, 700)
+    assert_matches_reference(centres, segment_offsets([50], device), points, off, 700)
 
 
 def test_fp64_cpu_matches_reference(seed):
@@ -120,9 +117,9 @@ def test_empty_inputs(device):
     assert idx.shape == (0, 4) and dist.shape == (0, 4)
     # Queries whose segment has no refs.
     query = torch.rand(5, 3, device=device)
-    idx, dist = knn(query, offsets_of([5], device), empty, offsets_of([0], device), 3)
+    idx, dist = knn(query, segment_offsets([5], device), empty, segment_offsets([0], device), 3)
     assert (idx == -1).all() and torch.isinf(dist).all()
-    idx, _ = knn(empty, offsets_of([0], device), query, offsets_of([5], device), 3)
+    idx, _ = knn(empty, segment_offsets([0], device), query, segment_offsets([5], device), 3)
     assert idx.shape == (0, 3)
 
 
@@ -133,7 +130,7 @@ def test_dense_api(device, seed, k):
     idx, dist = knn_dense(query, ref, k)
     assert idx.shape == (4, 175, k)
     for b in range(4):
-        want_idx, want_dist = knn_reference(query[b], offsets_of([175], device), ref[b], offsets_of([350], device), k)
+        want_idx, want_dist = knn_reference(query[b], segment_offsets([175], device), ref[b], segment_offsets([350], device), k)
         assert torch.equal(idx[b], want_idx) and torch.equal(dist[b], want_dist)
     short_idx, short_dist = knn_dense(query, ref[:, :10], 16)
     assert (short_idx[..., 10:] == -1).all() and torch.isinf(short_dist[..., 10:]).all()
@@ -153,8 +150,8 @@ def test_batched_equals_packed(device, seed, shape, k):
     ref[:, n // 2:n // 2 + n // 4] = ref[:, :n // 4]  # duplicates: ties
     query = torch.cat([ref[:, :m // 2], torch.rand(batch, m - m // 2, 3, device=device)], 1)
     idx, dist = knn_dense_rows(query, ref, k)
-    want_idx, want_dist = assert_matches_reference(query.reshape(-1, 3), offsets_of([m] * batch, device),
-                                                   ref.reshape(-1, 3), offsets_of([n] * batch, device), k)
+    want_idx, want_dist = assert_matches_reference(query.reshape(-1, 3), segment_offsets([m] * batch, device),
+                                                   ref.reshape(-1, 3), segment_offsets([n] * batch, device), k)
     assert torch.equal(idx, want_idx) and torch.equal(dist, want_dist)
 
 
@@ -203,7 +200,7 @@ def test_cuda_equals_cpu(seed, dtype, k):
     sizes = [700] * 6 + [0, 1, 13, 9000]
     points = torch.rand(sum(sizes), 3).to(dtype)
     points[-9000:-8000] = points[-8000:-7000]  # duplicate points: ties
-    off = offsets_of(sizes, "cpu")
+    off = segment_offsets(sizes, "cpu")
     cpu_idx, cpu_dist = knn(points.float(), off, points.float(), off, k)
     cuda_idx, cuda_dist = knn(points.cuda(), off.cuda(), points.cuda(), off.cuda(), k)
     assert torch.equal(cuda_idx.cpu(), cpu_idx)
@@ -221,7 +218,7 @@ def test_cuda_uses_current_stream_and_device(seed):
     if not has_cuda_kernels():
         pytest.skip("this build of msecnet has no CUDA kernels")
     points = torch.rand(20000, 3)
-    off = offsets_of([20000], "cpu")
+    off = segment_offsets([20000], "cpu")
     want, _ = knn(points, off, points, off, 16)
     stream = torch.cuda.Stream()
     with torch.cuda.stream(stream):
@@ -257,7 +254,7 @@ def test_torch_compile_fullgraph(device):
 
 def test_python_errors(device):
     points = torch.rand(10, 3, device=device)
-    off = offsets_of([10], device)
+    off = segment_offsets([10], device)
     bad = points.clone()
     bad[3, 1] = float("nan")
     with pytest.raises(ValueError, match="NaN or Inf.*rows: \\[3\\]"):
@@ -272,13 +269,13 @@ def test_python_errors(device):
     with pytest.raises(TypeError, match="must be int32"):
         knn(points, off.long(), points, off, 3)
     with pytest.raises(ValueError, match="segments"):
-        knn(points, offsets_of([4, 6], device), points, off, 3)
+        knn(points, segment_offsets([4, 6], device), points, off, 3)
     with pytest.raises(TypeError, match="same dtype"):
         knn(points.double(), off, points, off, 3)
     with pytest.raises(ValueError, match="one device"):
         knn(points, off, points.to("meta"), off.to("meta"), 3)
     with pytest.raises(ValueError, match="must equal the number of rows"):
-        knn(points.cpu(), offsets_of([9], "cpu"), points.cpu(), offsets_of([10], "cpu"), 3)
+        knn(points.cpu(), segment_offsets([9], "cpu"), points.cpu(), segment_offsets([10], "cpu"), 3)
     with pytest.raises(ValueError, match="batch"):
         knn_dense(torch.rand(2, 5, 3, device=device), torch.rand(3, 5, 3, device=device), 2)
 
@@ -306,21 +303,21 @@ def test_kernel_errors(device):
     """The C++ checks, reached when the op is called directly."""
     op = torch.ops.msecnet.knn
     points = torch.rand(10, 3, device=device)
-    off = offsets_of([10], device)
+    off = segment_offsets([10], device)
     with pytest.raises(RuntimeError, match="k must be positive"):
         op(points, off, points, off, 0)
     with pytest.raises(RuntimeError, match="1-D int32"):
         op(points, off.long(), points, off, 3)
     with pytest.raises(RuntimeError, match="segments but ref_offsets has"):
-        op(points, offsets_of([4, 6], device), points, off, 3)
+        op(points, segment_offsets([4, 6], device), points, off, 3)
     with pytest.raises(RuntimeError, match=r"shape \(n, 3\)"):
         op(points[:, :2].contiguous(), off, points, off, 3)
     with pytest.raises(RuntimeError, match="same dtype"):
         op(points.double(), off, points, off, 3)
     with pytest.raises(RuntimeError, match="must end at the number"):
-        op(points, offsets_of([9], device), points, off, 3)
+        op(points, segment_offsets([9], device), points, off, 3)
     with pytest.raises(RuntimeError, match="non-decreasing"):
-        op(points, offsets_of([5, 5], device), points, torch.tensor([7, 3], dtype=torch.int32, device=device), 3)
+        op(points, segment_offsets([5, 5], device), points, torch.tensor([7, 3], dtype=torch.int32, device=device), 3)
     if device.type == "cpu":
         with pytest.raises(RuntimeError, match="float32 or float64"):
             op(points.half(), off, points.half(), off, 3)

@@ -67,6 +67,11 @@ def check_index(name, idx, num_rows):
             raise IndexError(f"{name} holds indices in [{lo}, {hi}] but valid rows are -1 (none) to {num_rows - 1}")
 
 
+def segment_offsets(sizes, device):
+    """The int32 cumulative ends of packed segments of the given sizes (a host list or tensor)."""
+    return torch.as_tensor(sizes, dtype=torch.int64).cumsum(0).to(torch.int32).to(device)
+
+
 def dense_offsets(batch, n, device):
     """Offsets of B equal segments of n rows, made on the device (no host sync)."""
     return torch.arange(1, batch + 1, device=device, dtype=torch.int32) * n

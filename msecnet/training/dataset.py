@@ -8,6 +8,7 @@ import torch
 
 from .. import io
 from ..data import pcpnet
+from ..ops._checks import segment_offsets
 from ..patches import PATCH_SIZE, extract_patches
 
 TRAIN_LIST = "trainingset_whitenoise"
@@ -48,7 +49,7 @@ class PackedClouds:
         self.names = list(names)
         self.points = torch.cat([torch.as_tensor(p, dtype=torch.float32) for p in points]).to(device)
         self.normals = torch.cat([torch.as_tensor(n, dtype=torch.float32) for n in normals]).to(device)
-        self.offsets = torch.tensor(sizes, dtype=torch.int64).cumsum(0).to(torch.int32).to(device)
+        self.offsets = segment_offsets(sizes, device)
         self.num_points = sum(sizes)
 
     @classmethod
