@@ -184,19 +184,15 @@ def model_rows(b, device):
     b.row(f"gather_max {B * N // 2}x16 C=256", "gather_max", gmax, gmax)
     b.row("  (fwd+bwd)", "gather_max_backward", fwd_bwd(gmax, x), fwd_bwd(gmax, x))
     idx16s = neighbours(flat, off, flat, off, 16, device)
-    g = torch.randn(B * N, 64, device=device, requires_grad=True)
-    offset = torch.randn(B * N, 16, 3, device=device, requires_grad=True)
-    weight = torch.randn(64, 3, device=device, requires_grad=True)
-    gol = lambda: ops.gather_offset_linear(g, idx16s, offset, weight)
-    b.row(f"gather_offset_linear {B * N}x16 C=64", "gather_offset_linear", gol, gol)
-    b.row("  (fwd+bwd)", "gather_offset_linear_backward", fwd_bwd(gol, g, offset, weight),
-          fwd_bwd(gol, g, offset, weight))
-    if device.type == "cuda":  # inference runs it in bf16, where the kernel's register use differs most
-        g16, offset16, weight16 = (t.detach().bfloat16().requires_grad_() for t in (g, offset, weight))
-        gol16 = lambda: ops.gather_offset_linear(g16, idx16s, offset16, weight16)
-        b.row(f"gather_offset_linear {B * N}x16 C=64 bf16", "gather_offset_linear", gol16, gol16)
-        b.row("  (fwd+bwd)", "gather_offset_linear_backward", fwd_bwd(gol16, g16, offset16, weight16),
-              fwd_bwd(gol16, g16, offset16, weight16))
+    # On CUDA also in bf16: inference runs it so, and there the kernel's register use differs most.
+    for dtype, tag in [(torch.float32, "")] + ([(torch.bfloat16, " bf16")] if device.type == "cuda" else []):
+        g = torch.randn(B * N, 64, device=device, dtype=dtype, requires_grad=True)
+        offset = torch.randn(B * N, 16, 3, device=device, dtype=dtype, requires_grad=True)
+        weight = torch.randn(64, 3, device=device, dtype=dtype, requires_grad=True)
+        gol = lambda g=g, offset=offset, weight=weight: ops.gather_offset_linear(g, idx16s, offset, weight)
+        b.row(f"gather_offset_linear {B * N}x16 C=64{tag}", "gather_offset_linear", gol, gol)
+        b.row("  (fwd+bwd)", "gather_offset_linear_backward", fwd_bwd(gol, g, offset, weight),
+              fwd_bwd(gol, g, offset, weight))
 
 
 def _knn_peer_args(pts, k, device):
