@@ -37,17 +37,22 @@ step_tests() {
   grep -E "^(FAILED|ERROR)|passed|failed" "$LOGS/tests.log" | tail -30
   if [ "${STOP_ON_FAIL:-0}" = 1 ] && [ $rc != 0 ]; then echo "tests failed (exit $rc): stopping"; exit 1; fi
 }
-step_memcheck() {
-  (cd tests && timeout ${MEMCHECK_SECONDS:-150} compute-sanitizer --tool memcheck --error-exitcode 9 python -m pytest -q -rfE -p no:cacheprovider \
-     -k "cuda" ${MEMCHECK_FILES:-test_ops_fps.py test_ops_knn.py test_ops_interpolate.py test_ops_aggregate.py} > "$LOGS/memcheck.log" 2>&1; \
-   echo "memcheck exit $?"; grep -E "^(FAILED|ERROR)|passed|failed|ERROR SUMMARY" "$LOGS/memcheck.log" | tail -20)
+# sanitize TOOL SECONDS FILTER FILE...: the tests of FILE... that pytest's -k FILTER picks, under
+# compute-sanitizer's TOOL for at most SECONDS; the full log goes to $LOGS/TOOL.log.
+sanitize() {
+  local tool=$1 seconds=$2 filter=$3; shift 3
+  (cd tests && timeout "$seconds" compute-sanitizer --tool "$tool" --error-exitcode 9 python -m pytest -q -rfE \
+     -p no:cacheprovider -k "$filter" "$@" > "$LOGS/$tool.log" 2>&1; echo "$tool exit $?"; \
+   grep -E "^(FAILED|ERROR)|passed|failed|ERROR SUMMARY|RACECHECK SUMMARY|hazard" "$LOGS/$tool.log" | tail -20)
 }
-# Shared-memory hazards (racecheck) of the FPS kernels on the cluster cases (70 000-point segments).
+step_memcheck() {
+  sanitize memcheck "${MEMCHECK_SECONDS:-150}" cuda \
+    ${MEMCHECK_FILES:-test_ops_fps.py test_ops_knn.py test_ops_interpolate.py test_ops_aggregate.py}
+}
+# Shared-memory hazards of the FPS kernels on the cluster cases (70 000-point segments).
 step_racecheck() {
-  (cd tests && timeout ${RACECHECK_SECONDS:-150} compute-sanitizer --tool racecheck --error-exitcode 9 python -m pytest -q -rfE \
-     -p no:cacheprovider -k "${RACECHECK_TESTS:-test_cuda_equals_cpu and dtype0 and (sizes2 or sizes4)}" test_ops_fps.py \
-     > "$LOGS/racecheck.log" 2>&1; echo "racecheck exit $?"; grep -E "^(FAILED|ERROR)|passed|failed|RACECHECK SUMMARY|hazard" \
-     "$LOGS/racecheck.log" | tail -20)
+  sanitize racecheck "${RACECHECK_SECONDS:-150}" \
+    "${RACECHECK_TESTS:-test_cuda_equals_cpu and (cluster-float32 or cluster_with_small-float32)}" test_ops_fps.py
 }
 step_bench-ops() { python benchmarks/bench_ops.py --device cuda ${BENCH_OPS_ARGS:-} --json "$LOGS/bench_ops_cuda${BENCH_TAG:-}.json"; }
 # BENCH_TRAIN_ARGS narrows the native rows; BENCH_TRAIN_REFERENCE=0 skips the reference row.

@@ -86,14 +86,16 @@ def _fps_vectorised(points, m, start):
     return torch.tensor(out)
 
 
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16, torch.float64])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16, torch.float64],
+                         ids=lambda d: str(d).removeprefix("torch."))
 # [70000] and the last case run the cluster kernel on Hopper (segments beyond one block); 150 000
 # points overflow a 16-block cluster's registers, so its blocks stream their tails. With
 # [70000, 5, 1, 17] the mean size picks the cluster kernel too, so most blocks of the small segments
 # hold no rows, and the 17 identical points tie at distance 0 across blocks. The skewed batch puts
 # one large segment among many small ones (one block or warp each).
 @pytest.mark.parametrize("sizes", [[700] * 9, [3, 5000, 129, 1], [70000], [9000, 20000, 150000],
-                                   [70000, 5, 1, 17], [64] * 200 + [20000]])
+                                   [70000, 5, 1, 17], [64] * 200 + [20000]],
+                         ids=["patches", "mixed", "cluster", "cluster_streamed", "cluster_with_small", "skewed"])
 def test_cuda_equals_cpu(seed, dtype, sizes):
     if not (torch.cuda.is_available() and has_cuda_kernels()):
         pytest.skip("needs a GPU and the CUDA kernels")
