@@ -32,7 +32,9 @@ step_build() {
 step_tests() {
   # The full log goes to $LOGS: the reply keeps only the tail. STOP_ON_FAIL=1 makes a failure stop
   # the call's later steps (a kernel under test must pass before anything trains on it).
-  (cd tests && python -m pytest -q -rfEs -p no:cacheprovider "${TEST_FILES[@]}" > "$LOGS/tests.log" 2>&1)
+  # TESTS_SECONDS bounds it (a kernel that hangs must not eat the call).
+  (cd tests && timeout "${TESTS_SECONDS:-900}" python -m pytest -q -rfEs -p no:cacheprovider "${TEST_FILES[@]}" \
+     > "$LOGS/tests.log" 2>&1)
   local rc=$?
   grep -E "^(FAILED|ERROR)|passed|failed" "$LOGS/tests.log" | tail -30
   if [ "${STOP_ON_FAIL:-0}" = 1 ] && [ $rc != 0 ]; then echo "tests failed (exit $rc): stopping"; exit 1; fi
@@ -54,7 +56,8 @@ step_racecheck() {
   sanitize racecheck "${RACECHECK_SECONDS:-150}" \
     "${RACECHECK_TESTS:-test_cuda_equals_cpu and (cluster-float32 or cluster_with_small-float32)}" test_ops_fps.py
 }
-step_bench-ops() { python benchmarks/bench_ops.py --device cuda ${BENCH_OPS_ARGS:-} --json "$LOGS/bench_ops_cuda${BENCH_TAG:-}.json"; }
+# BENCH_OPS_SECONDS bounds each bench_ops run (here and in bench-ops-base).
+step_bench-ops() { timeout "${BENCH_OPS_SECONDS:-600}" python benchmarks/bench_ops.py --device cuda ${BENCH_OPS_ARGS:-} --json "$LOGS/bench_ops_cuda${BENCH_TAG:-}.json"; }
 # BENCH_TRAIN_ARGS narrows the native rows; BENCH_TRAIN_REFERENCE=0 skips the reference row.
 step_bench-train() {
   python benchmarks/bench_train.py --backend native --iters 15 ${BENCH_TRAIN_ARGS:-} --json "$LOGS/bench_train.json" \
@@ -133,10 +136,11 @@ step_eval() {
     tail -n 4 "$LOGS/eval_$name.log" "$LOGS/eval_${name}_pcpnet.log"
   done
 }
-# bench_inference.py of the tree in DIR, results in $LOGS/NAME.json, further options after.
+# bench_inference.py of the tree in DIR, results in $LOGS/NAME.json, further options after; at most
+# INFER_SECONDS.
 bench_inference_in() {
   local dir=$1 name=$2; shift 2
-  (cd "$dir" && PYTHONPATH=$dir python benchmarks/bench_inference.py --device cuda --d-fused ${INFER_WIDTHS:-256 512 1024} \
+  (cd "$dir" && PYTHONPATH=$dir timeout "${INFER_SECONDS:-600}" python benchmarks/bench_inference.py --device cuda --d-fused ${INFER_WIDTHS:-256 512 1024} \
      --backends native --repeats 5 ${INFER_ARGS:-} --json "$LOGS/$name.json" "$@")
 }
 # INFER_TAG names a second run's files in the same call (bench_inference$INFER_TAG.json, its profile);
@@ -163,7 +167,7 @@ step_build-base() {
 }
 step_bench-infer-base() { bench_inference_in "$BASE_TREE" bench_inference_base; }
 step_bench-ops-base() {
-  (cd "$BASE_TREE" && PYTHONPATH=$BASE_TREE python benchmarks/bench_ops.py --device cuda ${BENCH_OPS_ARGS:-} --json "$LOGS/bench_ops_cuda_base.json")
+  (cd "$BASE_TREE" && PYTHONPATH=$BASE_TREE timeout "${BENCH_OPS_SECONDS:-600}" python benchmarks/bench_ops.py --device cuda ${BENCH_OPS_ARGS:-} --json "$LOGS/bench_ops_cuda_base.json")
 }
 # Ten million points end to end (a generated torus): time per stage and bounded memory.
 step_infer-10m() {
