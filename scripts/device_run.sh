@@ -56,8 +56,12 @@ step_racecheck() {
   sanitize racecheck "${RACECHECK_SECONDS:-150}" \
     "${RACECHECK_TESTS:-test_cuda_equals_cpu and (cluster-float32 or cluster_with_small-float32)}" test_ops_fps.py
 }
-# BENCH_OPS_SECONDS bounds each bench_ops run (here and in bench-ops-base).
-step_bench-ops() { timeout "${BENCH_OPS_SECONDS:-600}" python benchmarks/bench_ops.py --device cuda ${BENCH_OPS_ARGS:-} --json "$LOGS/bench_ops_cuda${BENCH_TAG:-}.json"; }
+# bench_ops.py of the tree in DIR with BENCH_OPS_ARGS, results in $LOGS/NAME.json; at most BENCH_OPS_SECONDS.
+bench_ops_in() {
+  (cd "$1" && PYTHONPATH=$1 timeout "${BENCH_OPS_SECONDS:-600}" python benchmarks/bench_ops.py --device cuda \
+     ${BENCH_OPS_ARGS:-} --json "$LOGS/$2.json")
+}
+step_bench-ops() { bench_ops_in "$PWD" "bench_ops_cuda${BENCH_TAG:-}"; }
 # BENCH_TRAIN_ARGS narrows the native rows; BENCH_TRAIN_REFERENCE=0 skips the reference row.
 step_bench-train() {
   python benchmarks/bench_train.py --backend native --iters 15 ${BENCH_TRAIN_ARGS:-} --json "$LOGS/bench_train.json" \
@@ -166,9 +170,7 @@ step_build-base() {
   (cd "$BASE_TREE" && MAX_JOBS=16 python setup.py build_ext --inplace > "$LOGS/build_base.log" 2>&1) || { tail -20 "$LOGS/build_base.log"; exit 1; }
 }
 step_bench-infer-base() { bench_inference_in "$BASE_TREE" bench_inference_base; }
-step_bench-ops-base() {
-  (cd "$BASE_TREE" && PYTHONPATH=$BASE_TREE timeout "${BENCH_OPS_SECONDS:-600}" python benchmarks/bench_ops.py --device cuda ${BENCH_OPS_ARGS:-} --json "$LOGS/bench_ops_cuda_base.json")
-}
+step_bench-ops-base() { bench_ops_in "$BASE_TREE" bench_ops_cuda_base; }
 # Ten million points end to end (a generated torus): time per stage and bounded memory.
 step_infer-10m() {
   python benchmarks/bench_inference.py --device cuda --points 10000000 --d-fused 256 --precisions bf16 \

@@ -19,8 +19,6 @@ def _search_backend(device):
     return contextlib.nullcontext() if native else mops.use_backend("reference")
 
 
-
-
 def _knn_plain(k, xyz, new_xyz, offset, new_offset):
     """Per cloud: Euclidean distances, stable ascending sort, pointops' fill for short clouds."""
     idx, dist = [], []
