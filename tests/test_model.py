@@ -8,7 +8,8 @@ import torch.nn.functional as F
 from msecnet import ops
 from msecnet.model import MSECNet, MSECNetConfig, normal_loss
 from msecnet.model.msecnet import _Hierarchy
-from msecnet.model.layers import EdgeConv, Neighbourhood, PNConv, kept_eval_weights, knn_rows, neighbourhood
+from msecnet.model.layers import (EdgeConv, Neighbourhood, PNConv, Upsample, interpolation, kept_eval_weights, knn_rows,
+                                  neighbourhood)
 from msecnet.ops import _lib
 
 _NATIVE_OPS = ("fps", "knn", "interpolate", "interpolate_backward", "edge_relu_mean", "edge_relu_mean_backward",
@@ -155,6 +156,26 @@ def test_hoisted_pnconv_equals_the_plain_layer(c_in, mode, chunk_values, monkeyp
     if mode == "eval":  # without autograd: kept folded weights, ReLUs fused into the products
         with torch.no_grad():
             torch.testing.assert_close(conv(x, nb), expected)
+
+
+@pytest.mark.parametrize("grad", [True, False], ids=["autograd", "no_grad"])
+def test_hoisted_upsample_equals_the_plain_layer(grad):
+    """Eval mode multiplies the coarse features before interpolating them (the 3-NN weights sum to
+    1): the same as LBR on [skip, interpolated coarse], with autograd on (weights folded every time)
+    and off (kept weights)."""
+    torch.manual_seed(4)
+    fine = _patches(2, 41, seed=4, dtype=torch.float64)
+    coarse_xyz = fine[:, ::3]  # 14 points of each patch
+    interp = interpolation(fine, coarse_xyz)
+    up = Upsample(6, 5, 4).double()
+    coarse, skip = torch.randn(28, 6, dtype=torch.float64), torch.randn(82, 5, dtype=torch.float64)
+    up(coarse, skip, interp)  # one training pass moves the BatchNorm's running statistics off their init
+    up.eval()
+    lbr = up.lbr
+    expected = F.relu(lbr.bn(lbr.linear(torch.cat([skip, interp(coarse)], dim=1))))
+    with torch.set_grad_enabled(grad):
+        for _ in range(2):  # the second call without autograd reads the kept weights
+            torch.testing.assert_close(up(coarse, skip, interp), expected)
 
 
 def test_pnconv_gradients_equal_the_plain_layer_with_duplicate_points():

@@ -252,15 +252,28 @@ class Downsample(nn.Module):
 
 
 class Upsample(nn.Module):
-    """U-Net decoder step: LBR([skip, interpolated coarse features])."""
+    """U-Net decoder step: LBR([skip, interpolated coarse features]).
+
+    In eval mode the coarse columns' product runs before the interpolation, on the coarse rows (half
+    as many or fewer): the 3-NN weights sum to 1, so W [s; interp(c)] + b = W_s s + interp(W_c c + b).
+    That skips the concatenation and a third or more of the product, and interpolates c_out channels
+    instead of c_coarse (never more here)."""
 
     def __init__(self, c_coarse, c_skip, c_out):
         super().__init__()
         self.lbr = LBR(c_skip + c_coarse, c_out)
+        self.c_skip = c_skip
 
     def forward(self, coarse, skip, interp):
-        up = interp(coarse)
-        return self.lbr(torch.cat([skip, up.to(skip.dtype)], dim=1))
+        if self.training:
+            return self.lbr(torch.cat([skip, interp(coarse).to(skip.dtype)], dim=1))
+        w_skip, w_coarse, bias = eval_weights(self, compute_dtype(skip), self._folded)
+        up = interp(F.linear(coarse.to(w_coarse.dtype), w_coarse, bias))
+        return torch.addmm(up, skip.to(w_skip.dtype), w_skip.t()).relu_()
+
+    def _folded(self):
+        weight, bias = fold_batchnorm(self.lbr.linear.weight, self.lbr.linear.bias, self.lbr.bn)
+        return weight[:, :self.c_skip], weight[:, self.c_skip:], bias
 
 
 class EdgeConv(nn.Module):
