@@ -8,8 +8,8 @@ import torch.nn.functional as F
 from msecnet import ops
 from msecnet.model import MSECNet, MSECNetConfig, normal_loss
 from msecnet.model.msecnet import _Hierarchy
-from msecnet.model.layers import (EdgeConv, Neighbourhood, PNConv, Upsample, interpolation, kept_eval_weights, knn_rows,
-                                  neighbourhood)
+from msecnet.model.layers import (EdgeConv, MultiScaleFusion, Neighbourhood, PNConv, Upsample, interpolation,
+                                  kept_eval_weights, knn_rows, neighbourhood)
 from msecnet.ops import _lib
 
 _NATIVE_OPS = ("fps", "knn", "interpolate", "interpolate_backward", "edge_relu_mean", "edge_relu_mean_backward",
@@ -178,6 +178,37 @@ def test_hoisted_upsample_equals_the_plain_layer(grad):
             torch.testing.assert_close(up(coarse, skip, interp), expected)
 
 
+@pytest.mark.parametrize("grad", [True, False], ids=["autograd", "no_grad"])
+@pytest.mark.parametrize("residual", ["separate", "fused"])
+@pytest.mark.parametrize("levels", [(None, 2, 4, 8), (None, None), (2, None, 5)], ids=["pointnet2", "dense", "mixed"])
+def test_hoisted_fusion_equals_the_plain_layer(levels, residual, grad):
+    """Eval mode never concatenates the scales: each coarse scale's share of the entry product runs on
+    its own rows, one interpolation carries them all, the dense scales add theirs. The same as the
+    plain φ / residual LBRs on the concatenation of the interpolated scales; the first scale may be
+    coarse (the bias then rides with it) and dense scales may follow coarse ones."""
+    torch.manual_seed(6)
+    fine = _patches(2, 40, seed=6, dtype=torch.float64)
+    nb = neighbourhood(fine, fine, knn_rows(fine, fine, 5)[0])
+    channels = (4, 3, 6, 5)[:len(levels)]
+    scales = []
+    for c, step in zip(channels, levels):
+        if step is None:
+            scales.append((torch.randn(80, c, dtype=torch.float64), None))
+        else:  # a coarse level of every step-th point of each patch (odd sizes: 20, 10, 8 rows a patch)
+            coarse_xyz = fine[:, ::step]
+            scales.append((torch.randn(2 * coarse_xyz.shape[1], c, dtype=torch.float64),
+                           interpolation(fine, coarse_xyz)))
+    fusion = MultiScaleFusion(channels, 7, residual=residual).double()
+    fusion(scales, nb)  # one training pass moves the BatchNorms' running statistics off their init
+    fusion.eval()
+    f = torch.cat([s if interp is None else interp(s) for s, interp in scales], dim=1)
+    phi = fusion.phi(f)
+    expected = (fusion.align(f) if residual == "separate" else phi) + fusion.beta(fusion.alpha(phi, nb))
+    with torch.set_grad_enabled(grad):
+        for _ in range(2):  # the second call without autograd reads the kept weights
+            torch.testing.assert_close(fusion(scales, nb), expected)
+
+
 def test_pnconv_gradients_equal_the_plain_layer_with_duplicate_points():
     """The max over neighbours takes torch.max's backward (one maximum gets the gradient) where the
     plain layer's amax splits it among ties: with duplicate points, whose rows tie exactly, the
@@ -256,7 +287,7 @@ def test_kept_eval_weights_follow_changes_of_the_parameters():
     with torch.no_grad():
         first = model(xyz)
         kept = kept_eval_weights(model)
-        assert any(t.shape == model.fusion.phi.linear.weight.shape for t in kept)
+        assert any(t.shape == model.fusion.beta[0].linear.weight.shape for t in kept)
         assert not any(vars(m).get("_eval_weights") for m in model.modules())  # kept outside: copies stay clean
         model.double()  # moving or casting the model drops what it kept
         assert kept_eval_weights(model) == [] and model(xyz.double()).dtype == torch.float64

@@ -5,6 +5,7 @@ indices are global rows of that flattening, so the fused ops of `msecnet.ops` ap
 every BatchNorm sees all (point[, neighbour]) entries, as the plain implementation's does.
 Coordinates stay in the parameters' dtype (fp32 under autocast); only features become half.
 """
+import itertools
 import weakref
 from typing import NamedTuple
 
@@ -315,23 +316,67 @@ class MultiScaleFusion(nn.Module):
     """f^ms = residual + β(α(φ(f))): φ = LBR(c_in -> d), α = PN-conv(d -> d) over the msec
     neighbourhood (space transformation), β = 3 x LBR(d -> d) (channel transformation). The
     residual is a separate LBR(c_in -> d) of the input ("separate", the authors' implementation)
-    or φ's output ("fused", the paper's Eq. 4)."""
+    or φ's output ("fused", the paper's Eq. 4).
 
-    def __init__(self, c_in, d, space=True, channel=True, residual="separate"):
+    f is the concatenation of the scales at the dense rows: forward takes the scales as
+    [(features, Interpolation onto the dense rows, or None where they are dense)], in the order of
+    `scale_channels`. In eval mode f is never built: φ and the residual's LBR share one product whose
+    columns split by scale, and a coarse scale's part runs on its own rows before the interpolation
+    (the 3-NN weights sum to 1, as in Upsample). One interpolation with the coarse scales' neighbours
+    side by side (3 per scale, rows offset into their stacked products) then carries all of them to
+    the dense rows, and the dense scales add their parts in `addmm`s. For the PointNet++ scales
+    (64 + 128 + 256 + 512 channels at 1, 1/2, 1/4, 1/8 of the rows) that is a quarter of the product."""
+
+    def __init__(self, scale_channels, d, space=True, channel=True, residual="separate"):
         super().__init__()
+        self.scale_channels = tuple(scale_channels)
+        c_in = sum(self.scale_channels)
         self.phi = LBR(c_in, d)
         self.alpha = PNConv(d, d) if space else None
         self.beta = nn.Sequential(LBR(d, d), LBR(d, d), LBR(d, d)) if channel else None
         self.align = LBR(c_in, d) if residual == "separate" else None
 
-    def forward(self, f, nb):
-        fused = self.phi(f)
+    def forward(self, scales, nb):
+        if self.training:
+            dense = [s if interp is None else interp(s) for s, interp in scales]
+            f = torch.cat([s.to(dense[0].dtype) for s in dense], dim=1)
+            fused = self.phi(f)
+            residual = self.align(f) if self.align is not None else fused
+        else:
+            fused, residual = self._entry_eval(scales)
         h = fused
         if self.alpha is not None:
             h = self.alpha(h, nb)
         if self.beta is not None:
             h = self.beta(h)
-        return (self.align(f) if self.align is not None else fused) + h
+        return residual + h
+
+    def _entry_eval(self, scales):
+        """φ(f) and the residual (φ's output again for "fused") without the concatenation f."""
+        dtype = compute_dtype(scales[0][0])
+        *blocks, bias = eval_weights(self, dtype, self._folded_entry)
+        parts = [(s.to(dtype), w, interp) for (s, interp), w in zip(scales, blocks)]
+        coarse = [(s, w, interp) for s, w, interp in parts if interp is not None]
+        out = None
+        if coarse:
+            stacked = torch.cat([F.linear(s, w, bias if i == 0 else None) for i, (s, w, _) in enumerate(coarse)])
+            offsets = itertools.accumulate([0] + [s.shape[0] for s, _, _ in coarse[:-1]])
+            idx = torch.cat([interp.idx + o for (_, _, interp), o in zip(coarse, offsets)], dim=1)
+            weight = torch.cat([interp.weight for _, _, interp in coarse], dim=1)
+            out = ops.interpolate(stacked, idx, weight.to(dtype))
+        for s, w, interp in parts:
+            if interp is None:
+                out = F.linear(s, w, bias) if out is None else torch.addmm(out, s, w.t())
+        out = out.relu_()
+        d = self.phi.linear.out_features
+        return out[:, :d], (out[:, d:] if self.align is not None else out)
+
+    def _folded_entry(self):
+        """The folded φ (and residual LBR) stacked by output rows, split into each scale's columns."""
+        folded = [fold_batchnorm(lbr.linear.weight, lbr.linear.bias, lbr.bn)
+                  for lbr in (self.phi, self.align) if lbr is not None]
+        weight = torch.cat([w for w, _ in folded])
+        return (*weight.split(self.scale_channels, dim=1), torch.cat([b for _, b in folded]))
 
 
 class AdaptiveLaplacian(nn.Module):

@@ -226,7 +226,7 @@ class MSECNet(nn.Module):
         self.fusion = self.laplacian = self.conditioning = None
         if cfg.msec_stream:
             d = cfg.d_fused
-            self.fusion = MultiScaleFusion(sum(scale_channels[:cfg.num_scales]), d,
+            self.fusion = MultiScaleFusion(scale_channels[:cfg.num_scales], d,
                                            space=cfg.transform != "channel", channel=cfg.transform != "space",
                                            residual=cfg.fusion_residual)
             self.laplacian = AdaptiveLaplacian(d) if cfg.laplacian == "adaptive" else RawLaplacian()
@@ -263,7 +263,7 @@ class MSECNet(nn.Module):
         xyz = xyz.to(self.head[0].weight.dtype)  # coordinates stay full precision under autocast
         fb, scales, msec_nb = self._backbone(xyz)
         if self.fusion is not None:
-            f_ms = self.fusion(torch.cat([s.to(scales[0].dtype) for s in scales], dim=1), msec_nb)
+            f_ms = self.fusion(scales, msec_nb)
             fb = self.conditioning(fb, self.laplacian(f_ms, msec_nb.idx))
         return self._head(fb).view(batch, n, 3)
 
@@ -274,8 +274,9 @@ class MSECNet(nn.Module):
         return F.linear(lbr_eval(self.head, fb, linear, bn), out.weight, out.bias)
 
     def _backbone(self, xyz):
-        """f^b (None without a decoder), the stream's S scales at the dense points and the
-        stream's neighbourhood (both None without the stream)."""
+        """f^b (None without a decoder), the stream's S scales as (features, Interpolation onto the
+        dense points or None where they are dense; MultiScaleFusion's input) and the stream's
+        neighbourhood (both None without the stream)."""
         cfg = self.config
         stream = cfg.msec_stream
         if cfg.backbone == "dgcnn":
@@ -283,7 +284,8 @@ class MSECNet(nn.Module):
             fb = self.decoder(scales, xyz.shape[0]) if self.decoder is not None else None
             if not stream:
                 return fb, None, None
-            return fb, scales[:cfg.num_scales], neighbourhood(xyz, xyz, knn_rows(xyz, xyz, cfg.msec_k)[0])
+            msec = neighbourhood(xyz, xyz, knn_rows(xyz, xyz, cfg.msec_k)[0])
+            return fb, [(s, None) for s in scales[:cfg.num_scales]], msec
         geo = _Hierarchy(xyz, cfg.backbone_k, cfg.msec_k if stream else 0)
         feats = self.encoder(geo)
         decoded = self.decoder(feats, geo) if self.decoder is not None else [None]  # levels 2, 1, 0
@@ -291,5 +293,6 @@ class MSECNet(nn.Module):
             return decoded[-1], None, None
         # "gradual": the decoder's features of levels 1, 2 and its input f^4 replace f^2..f^4
         coarse = feats[1:] if cfg.interpolation == "direct" else [decoded[1], decoded[0], feats[3]]
-        scales = [feats[0]] + [geo.to_dense[level](f) for level, f in enumerate(coarse[:cfg.num_scales - 1], start=1)]
+        scales = [(feats[0], None)]
+        scales += [(f, geo.to_dense[level]) for level, f in enumerate(coarse[:cfg.num_scales - 1], start=1)]
         return decoded[-1], scales, geo.msec
