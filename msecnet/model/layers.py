@@ -360,6 +360,7 @@ class MultiScaleFusion(nn.Module):
         out = None
         if coarse:
             stacked = torch.cat([F.linear(s, w, bias if i == 0 else None) for i, (s, w, _) in enumerate(coarse)])
+            # knn_rows leaves no slot empty, so every offset index is a row of the stack
             offsets = itertools.accumulate([0] + [s.shape[0] for s, _, _ in coarse[:-1]])
             idx = torch.cat([interp.idx + o for (_, _, interp), o in zip(coarse, offsets)], dim=1)
             weight = torch.cat([interp.weight for _, _, interp in coarse], dim=1)
