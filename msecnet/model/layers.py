@@ -150,6 +150,47 @@ def lbr_eval(owner, x, linear, bn, negative_slope=0.0):
     return linear_relu(x, weight, bias)
 
 
+def concat_at_dense_rows(scales):
+    """Scales [(features, Interpolation onto the dense rows, or None where they are dense)] side by
+    side at the dense rows, in the first one's dtype: the input of an LBR over several scales."""
+    dense = [s if interp is None else interp(s) for s, interp in scales]
+    return torch.cat([s.to(dense[0].dtype) for s in dense], dim=1)
+
+
+def folded_by_scale(lbrs, channels):
+    """LBRs that read the same concatenated input, folded (`eval_weights`' make): their weights stacked
+    by output rows and split into each scale's columns, then their stacked bias."""
+    folded = [fold_batchnorm(lbr.linear.weight, lbr.linear.bias, lbr.bn) for lbr in lbrs]
+    weight = torch.cat([w for w, _ in folded])
+    return (*weight.split(tuple(channels), dim=1), torch.cat([b for _, b in folded]))
+
+
+def lbr_of_scales_eval(scales, blocks, bias):
+    """relu(W concat_at_dense_rows(scales) + b), W split into each scale's column block, without the
+    concatenation. The 3-NN weights sum to 1, so interp(c) W_c^T = interp(c W_c^T): a coarse scale's
+    share is multiplied on its own rows (fewer) before it is interpolated, with the bias riding on the
+    first one. Several coarse scales go through one interpolation with their neighbours side by side
+    (rows offset into their stacked products); the dense scales add their shares in `addmm`s."""
+    dtype = blocks[0].dtype
+    parts = [(s.to(dtype), w, interp) for (s, interp), w in zip(scales, blocks)]
+    coarse = [(s, w, interp) for s, w, interp in parts if interp is not None]
+    out = None
+    if len(coarse) == 1:  # nothing to stack: its own interpolation
+        s, w, interp = coarse[0]
+        out = interp(F.linear(s, w, bias))
+    elif coarse:
+        stacked = torch.cat([F.linear(s, w, bias if i == 0 else None) for i, (s, w, _) in enumerate(coarse)])
+        # knn_rows leaves no slot empty, so every offset index is a row of the stack
+        offsets = itertools.accumulate([0] + [s.shape[0] for s, _, _ in coarse[:-1]])
+        idx = torch.cat([interp.idx + o for (_, _, interp), o in zip(coarse, offsets)], dim=1)
+        weight = torch.cat([interp.weight for _, _, interp in coarse], dim=1)
+        out = ops.interpolate(stacked, idx, weight.to(dtype))
+    for s, w, interp in parts:
+        if interp is None:
+            out = F.linear(s, w, bias) if out is None else torch.addmm(out, s, w.t())
+    return out.relu_()
+
+
 class LBR(nn.Module):
     """Linear -> BatchNorm1d -> ReLU (leaky when negative_slope > 0) on (..., C) features, the
     BatchNorm taken over all leading entries."""
@@ -256,25 +297,23 @@ class Upsample(nn.Module):
     """U-Net decoder step: LBR([skip, interpolated coarse features]).
 
     In eval mode the coarse columns' product runs before the interpolation, on the coarse rows (half
-    as many or fewer): the 3-NN weights sum to 1, so W [s; interp(c)] + b = W_s s + interp(W_c c + b).
-    That skips the concatenation and a third or more of the product, and interpolates c_out channels
-    instead of c_coarse (never more here)."""
+    as many or fewer; `lbr_of_scales_eval`). That skips the concatenation and a third or more of the
+    product, and interpolates c_out channels instead of c_coarse (never more here)."""
 
     def __init__(self, c_coarse, c_skip, c_out):
         super().__init__()
         self.lbr = LBR(c_skip + c_coarse, c_out)
-        self.c_skip = c_skip
+        self.scale_channels = (c_skip, c_coarse)
 
     def forward(self, coarse, skip, interp):
+        scales = [(skip, None), (coarse, interp)]
         if self.training:
-            return self.lbr(torch.cat([skip, interp(coarse).to(skip.dtype)], dim=1))
-        w_skip, w_coarse, bias = eval_weights(self, compute_dtype(skip), self._folded)
-        up = interp(F.linear(coarse.to(w_coarse.dtype), w_coarse, bias))
-        return torch.addmm(up, skip.to(w_skip.dtype), w_skip.t()).relu_()
+            return self.lbr(concat_at_dense_rows(scales))
+        *blocks, bias = eval_weights(self, compute_dtype(skip), self._folded)
+        return lbr_of_scales_eval(scales, blocks, bias)
 
     def _folded(self):
-        weight, bias = fold_batchnorm(self.lbr.linear.weight, self.lbr.linear.bias, self.lbr.bn)
-        return weight[:, :self.c_skip], weight[:, self.c_skip:], bias
+        return folded_by_scale([self.lbr], self.scale_channels)
 
 
 class EdgeConv(nn.Module):
@@ -321,11 +360,9 @@ class MultiScaleFusion(nn.Module):
     f is the concatenation of the scales at the dense rows: forward takes the scales as
     [(features, Interpolation onto the dense rows, or None where they are dense)], in the order of
     `scale_channels`. In eval mode f is never built: φ and the residual's LBR share one product whose
-    columns split by scale, and a coarse scale's part runs on its own rows before the interpolation
-    (the 3-NN weights sum to 1, as in Upsample). One interpolation with the coarse scales' neighbours
-    side by side (3 per scale, rows offset into their stacked products) then carries all of them to
-    the dense rows, and the dense scales add their parts in `addmm`s. For the PointNet++ scales
-    (64 + 128 + 256 + 512 channels at 1, 1/2, 1/4, 1/8 of the rows) that is a quarter of the product."""
+    columns split by scale, each coarse scale's share on its own rows (`lbr_of_scales_eval`). For the
+    PointNet++ scales (64 + 128 + 256 + 512 channels at 1, 1/2, 1/4, 1/8 of the rows) that is a
+    quarter of the product."""
 
     def __init__(self, scale_channels, d, space=True, channel=True, residual="separate"):
         super().__init__()
@@ -338,8 +375,7 @@ class MultiScaleFusion(nn.Module):
 
     def forward(self, scales, nb):
         if self.training:
-            dense = [s if interp is None else interp(s) for s, interp in scales]
-            f = torch.cat([s.to(dense[0].dtype) for s in dense], dim=1)
+            f = concat_at_dense_rows(scales)
             fused = self.phi(f)
             residual = self.align(f) if self.align is not None else fused
         else:
@@ -353,31 +389,13 @@ class MultiScaleFusion(nn.Module):
 
     def _entry_eval(self, scales):
         """φ(f) and the residual (φ's output again for "fused") without the concatenation f."""
-        dtype = compute_dtype(scales[0][0])
-        *blocks, bias = eval_weights(self, dtype, self._folded_entry)
-        parts = [(s.to(dtype), w, interp) for (s, interp), w in zip(scales, blocks)]
-        coarse = [(s, w, interp) for s, w, interp in parts if interp is not None]
-        out = None
-        if coarse:
-            stacked = torch.cat([F.linear(s, w, bias if i == 0 else None) for i, (s, w, _) in enumerate(coarse)])
-            # knn_rows leaves no slot empty, so every offset index is a row of the stack
-            offsets = itertools.accumulate([0] + [s.shape[0] for s, _, _ in coarse[:-1]])
-            idx = torch.cat([interp.idx + o for (_, _, interp), o in zip(coarse, offsets)], dim=1)
-            weight = torch.cat([interp.weight for _, _, interp in coarse], dim=1)
-            out = ops.interpolate(stacked, idx, weight.to(dtype))
-        for s, w, interp in parts:
-            if interp is None:
-                out = F.linear(s, w, bias) if out is None else torch.addmm(out, s, w.t())
-        out = out.relu_()
+        *blocks, bias = eval_weights(self, compute_dtype(scales[0][0]), self._folded)
+        out = lbr_of_scales_eval(scales, blocks, bias)
         d = self.phi.linear.out_features
         return out[:, :d], (out[:, d:] if self.align is not None else out)
 
-    def _folded_entry(self):
-        """The folded φ (and residual LBR) stacked by output rows, split into each scale's columns."""
-        folded = [fold_batchnorm(lbr.linear.weight, lbr.linear.bias, lbr.bn)
-                  for lbr in (self.phi, self.align) if lbr is not None]
-        weight = torch.cat([w for w, _ in folded])
-        return (*weight.split(self.scale_channels, dim=1), torch.cat([b for _, b in folded]))
+    def _folded(self):
+        return folded_by_scale([lbr for lbr in (self.phi, self.align) if lbr is not None], self.scale_channels)
 
 
 class AdaptiveLaplacian(nn.Module):
