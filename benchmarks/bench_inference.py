@@ -31,7 +31,7 @@ from _timing import backend_variants, time_call, variant_label, write_profile  #
 
 from msecnet import io, ops
 from msecnet.inference import PRECISIONS, estimate_normals, graphs, patch_cover
-from msecnet.inference.estimate import centred, default_batch_size
+from msecnet.inference.estimate import normalised, default_batch_size
 from msecnet.model import MSECNet
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -113,7 +113,7 @@ def time_cover(points, device, settings, repeats, end_to_end):
     """Median seconds of `patch_cover` alone and of `end_to_end(cover_candidates)` (a whole
     estimate_normals call) per FIRST:MAX candidate setting, the default's first (the comparison in
     the same run); every setting must give the default's centres."""
-    xyz = centred(points, device)  # the cloud as estimate_normals covers it
+    xyz = normalised(points, device)  # the cloud as estimate_normals covers it
     expected = patch_cover(xyz)
     defaults = inspect.signature(patch_cover).parameters
     default = f"{defaults['first_candidates'].default}:{defaults['max_candidates'].default}"

@@ -231,9 +231,9 @@ def test_torch_in_torch_out_same_seed_same_normals(numpy_normals, model, cloud):
 def test_pipelined_stages_equal_their_plain_composition(model, cloud):
     """estimate_normals overlaps the cover's passes with the batches; its normals equal those of the
     stages one after the other (cover, patches by a fresh search, forward, merge) bit for bit."""
-    from msecnet.inference.estimate import centred
+    from msecnet.inference.estimate import normalised
     from msecnet.patches import extract_patches
-    xyz = centred(torch.from_numpy(cloud), "cpu")
+    xyz = normalised(torch.from_numpy(cloud), "cpu")
     merger = NormalMerger(xyz.shape[0], "cpu")
     with torch.inference_mode():
         patches = extract_patches(xyz, patch_cover(xyz, PATCH, seed=2), k=PATCH)
@@ -412,6 +412,21 @@ def test_merge_mean_and_seed_change_the_result_but_not_the_contract(numpy_normal
     normals = estimate_normals(cloud, model=model, device="cpu", patch_size=PATCH, seed=1, merge="mean")
     np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-6)
     assert not np.allclose(np.abs(normals), np.abs(numpy_normals), atol=1e-3)
+
+
+@pytest.mark.parametrize("scale, shift", [(2.0 ** 40, 0.0), (1e20, 0.0), (1e-30, 0.0), (3.7, 5e6), (1.0, -4e5)])
+def test_normals_do_not_depend_on_the_clouds_position_or_scale(numpy_normals, model, cloud, scale, shift):
+    """Squared distances of a cloud 1e20 wide overflow float32 and those of one 1e-30 wide underflow:
+    every distance ties and the cover needs a patch per point. estimate_normals works on the centred
+    cloud scaled by a power of two, so such clouds (and far-from-origin scans) get the same normals:
+    bit for bit where the scale is a power of two, to float32 rounding otherwise."""
+    exact = math.log2(scale).is_integer() and shift == 0
+    moved = cloud * np.float32(scale) if exact else cloud.astype(np.float64) * scale + shift
+    normals = estimate_normals(moved, model=model, device="cpu", patch_size=PATCH, seed=0)
+    if exact:
+        np.testing.assert_array_equal(normals, numpy_normals)
+    else:
+        np.testing.assert_allclose(np.abs(normals), np.abs(numpy_normals), rtol=0, atol=1e-3)
 
 
 def test_bad_input_gets_clear_errors(model, cloud):

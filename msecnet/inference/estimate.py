@@ -89,7 +89,7 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
         model = model.to(device)
     stage = _StageTimer(timings, device)
 
-    xyz = centred(tensor, device)
+    xyz = normalised(tensor, device)
 
     was_training = model.training
     model.eval()
@@ -201,12 +201,19 @@ class _SideStream:
         return patches
 
 
-def centred(points, device):
-    """float32 points on `device`, shifted so their bounding box is centred on the origin. The shift
-    is done in float64 so float32 stays precise for far-from-origin scans (e.g. UTM coordinates);
-    patches are translation invariant, so normals do not change."""
+def normalised(points, device):
+    """float32 points on `device`, their bounding box centred on the origin and scaled by a power of
+    two to a half-side in [0.5, 1). Normals do not depend on position or scale (patches are centred
+    and scaled into the unit ball), but float32 does: the shift in float64 keeps far-from-origin
+    scans (UTM coordinates) precise, and the scale keeps squared distances from overflowing (extents
+    near 1e20) or underflowing (near 1e-20), where every distance would tie and the cover would need
+    one patch per point. A power of two changes no rounding, so ordinary clouds get the same bits."""
     xyz = torch.as_tensor(points).to(device=device, dtype=torch.float64)
-    return (xyz - (xyz.amin(0) + xyz.amax(0)) / 2).float()
+    low, high = xyz.amin(0), xyz.amax(0)
+    half_side = (high / 2 - low / 2).max()  # halves first: no overflow near the float64 limit
+    # frexp(0) = (0, 0): coincident points stay as they are; -1000 keeps 2**-exponent a float64
+    exponent = max(int(torch.frexp(half_side).exponent), -1000)
+    return ((xyz - (low / 2 + high / 2)) * 2.0 ** -exponent).float()
 
 
 def _as_tensor(points):
