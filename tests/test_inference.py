@@ -15,6 +15,7 @@ from msecnet import io, ops
 from msecnet.cli import main as cli_main
 from msecnet.inference import NormalMerger, cover_reference, estimate_normals, patch_cover
 from msecnet.inference.cover import neighbourhoods
+from msecnet.inference.estimate import distinct_points
 from msecnet.model import MSECNet
 from msecnet.pretrained import load_weights, save_weights
 
@@ -233,14 +234,14 @@ def test_pipelined_stages_equal_their_plain_composition(model, cloud):
     stages one after the other (cover, patches by a fresh search, forward, merge) bit for bit."""
     from msecnet.inference.estimate import normalised
     from msecnet.patches import extract_patches
-    xyz = normalised(torch.from_numpy(cloud), "cpu")
+    xyz, inverse = distinct_points(normalised(torch.from_numpy(cloud), "cpu"))
     merger = NormalMerger(xyz.shape[0], "cpu")
     with torch.inference_mode():
         patches = extract_patches(xyz, patch_cover(xyz, PATCH, seed=2), k=PATCH)
         for start in range(0, patches.idx.shape[0], 8):
             predicted = model(patches.xyz[start:start + 8])
             merger.update(patches.idx[start:start + 8], predicted @ patches.rotation[start:start + 8].transpose(1, 2))
-    expected = torch.nn.functional.normalize(merger.result(), dim=1).numpy()
+    expected = torch.nn.functional.normalize(merger.result()[inverse], dim=1).numpy()
     normals = estimate_normals(cloud, model=model, device="cpu", patch_size=PATCH, batch_size=8, seed=2)
     np.testing.assert_array_equal(normals, expected)
 
@@ -427,6 +428,30 @@ def test_normals_do_not_depend_on_the_clouds_position_or_scale(numpy_normals, mo
         np.testing.assert_array_equal(normals, numpy_normals)
     else:
         np.testing.assert_allclose(np.abs(normals), np.abs(numpy_normals), rtol=0, atol=1e-3)
+
+
+def test_distinct_points_keep_the_first_copies_in_order():
+    gen = torch.Generator().manual_seed(7)
+    xyz = torch.randint(0, 3, (401, 3), generator=gen).float() / 2
+    xyz[11] = -0.0  # equal to +0.0, so a duplicate of any origin row
+    distinct, inverse = distinct_points(xyz)
+    _, first = np.unique((xyz + 0.0).numpy(), axis=0, return_index=True)
+    torch.testing.assert_close(distinct, xyz[np.sort(first)] + 0.0, rtol=0, atol=0)
+    torch.testing.assert_close(distinct[inverse], xyz + 0.0, rtol=0, atol=0)
+    unique = torch.rand(300, 3, generator=gen)
+    distinct, inverse = distinct_points(unique)
+    assert torch.equal(distinct, unique) and torch.equal(inverse, torch.arange(300))
+
+
+def test_a_cluster_of_coincident_points_costs_no_extra_patches(numpy_normals, model, cloud):
+    """Scanners store missing returns as one position: 400 copies of a point (more than a patch)
+    share its normal and leave the rest of the cloud's normals bit for bit as they were."""
+    clustered = np.concatenate([cloud, np.repeat(cloud[5:6], 400, axis=0)])
+    normals = estimate_normals(clustered, model=model, device="cpu", patch_size=PATCH, seed=0)
+    np.testing.assert_array_equal(normals[:len(cloud)], numpy_normals)
+    np.testing.assert_array_equal(normals[len(cloud):], np.repeat(numpy_normals[5:6], 400, axis=0))
+    with pytest.raises(ValueError, match=f"has {PATCH + 10} points but only 10 distinct positions"):
+        estimate_normals(np.repeat(cloud[:10], [PATCH + 1] + [1] * 9, axis=0), model=model, patch_size=PATCH)
 
 
 def test_bad_input_gets_clear_errors(model, cloud):

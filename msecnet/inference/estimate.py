@@ -89,7 +89,11 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
         model = model.to(device)
     stage = _StageTimer(timings, device)
 
-    xyz = normalised(tensor, device)
+    xyz, inverse = distinct_points(normalised(tensor, device))
+    if xyz.shape[0] < patch_size:
+        raise ValueError(f"the cloud has {tensor.shape[0]} points but only {xyz.shape[0]} distinct positions; MSECNet "
+                         f"needs at least {patch_size} (one patch); use a classical estimator (msecnet predict "
+                         f"--method pca) or a denser sampling")
 
     was_training = model.training
     model.eval()
@@ -123,7 +127,7 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
                 if found is None:
                     break
             bar.close()
-            normals = merger.result()
+            normals = merger.result()[inverse]  # duplicates take their first copy's normal
     finally:
         model.train(was_training)
     if oriented:
@@ -214,6 +218,29 @@ def normalised(points, device):
     # frexp(0) = (0, 0): coincident points stay as they are; -1000 keeps 2**-exponent a float64
     exponent = max(int(torch.frexp(half_side).exponent), -1000)
     return ((xyz - (low / 2 + high / 2)) * 2.0 ** -exponent).float()
+
+
+def distinct_points(xyz):
+    """(the distinct rows of float32 `xyz` in their first copy's order, each row's index among them).
+    Exact duplicates carry no geometry, and the kNN breaks distance ties by index, so a patch around
+    a cluster of coincident points (scanners store missing returns as the origin) holds only the
+    cluster's first 700 copies: every other copy would need a patch of its own (3 000 copies at one
+    spot turn a 20 000-point sphere's 72 patches into 2 600). Duplicates are estimated once instead;
+    a cloud without them keeps every row in place, so its normals do not change. Two stable sorts of
+    the coordinates' bits (no float comparison of the rows; +0.0 folds -0.0 in)."""
+    n = xyz.shape[0]
+    bits = (xyz + 0.0).view(torch.int32).long() & 0xFFFFFFFF
+    order = torch.sort(bits[:, 2], stable=True).indices
+    order = order[torch.sort((bits[order, 0] << 32) | bits[order, 1], stable=True).indices]
+    run = bits[order]
+    starts = torch.ones(n, dtype=torch.bool, device=xyz.device)
+    starts[1:] = (run[1:] != run[:-1]).any(1)
+    first = order[starts]  # the lowest row of each group: the sorts are stable
+    copy_of = torch.empty_like(order)
+    copy_of[order] = first[starts.cumsum(0) - 1]
+    kept = torch.zeros(n, dtype=torch.bool, device=xyz.device)
+    kept[first] = True
+    return xyz[kept], (kept.cumsum(0) - 1)[copy_of]
 
 
 def _as_tensor(points):
