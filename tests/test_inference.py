@@ -432,7 +432,7 @@ def test_normals_do_not_depend_on_the_clouds_position_or_scale(numpy_normals, mo
 
 def test_distinct_points_keep_the_first_copies_in_order():
     gen = torch.Generator().manual_seed(7)
-    xyz = torch.randint(0, 3, (401, 3), generator=gen).float() / 2
+    xyz = torch.randint(-2, 3, (401, 3), generator=gen).float() / 2  # signed: the sign bit reaches the key
     xyz[11] = -0.0  # equal to +0.0, so a duplicate of any origin row
     distinct, inverse = distinct_points(xyz)
     _, first = np.unique((xyz + 0.0).numpy(), axis=0, return_index=True)
