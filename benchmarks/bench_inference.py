@@ -31,7 +31,7 @@ from _timing import backend_variants, time_call, variant_label, write_profile  #
 
 from msecnet import io, ops
 from msecnet.inference import PRECISIONS, estimate_normals, graphs, patch_cover
-from msecnet.inference.estimate import normalised, default_batch_size
+from msecnet.inference.estimate import default_batch_size, normalised
 from msecnet.model import MSECNet
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -90,10 +90,7 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
     stage = _StageTimer(timings, device)
 
     xyz, inverse = distinct_points(normalised(tensor, device))
-    if xyz.shape[0] < patch_size:
-        raise ValueError(f"the cloud has {tensor.shape[0]} points but only {xyz.shape[0]} distinct positions; MSECNet "
-                         f"needs at least {patch_size} (one patch); use a classical estimator (msecnet predict "
-                         f"--method pca) or a denser sampling")
+    _check_count(tensor.shape[0], xyz.shape[0], patch_size)
 
     was_training = model.training
     model.eval()
@@ -272,10 +269,16 @@ def _check_points(points, patch_size):
         shown = ", ".join(str(r) for r in bad[:10].tolist()) + (", ..." if bad.numel() > 10 else "")
         raise ValueError(f"points has NaN or Inf coordinates in {bad.numel()} rows ({shown}); "
                          "remove or repair those rows first")
-    if points.shape[0] < patch_size:
-        raise ValueError(f"the cloud has {points.shape[0]} points but MSECNet needs at least {patch_size} "
-                         f"(one patch); use a classical estimator for tiny clouds (msecnet predict "
-                         f"--method pca) or a denser sampling")
+    _check_count(points.shape[0], points.shape[0], patch_size)
+
+
+def _check_count(points, distinct, patch_size):
+    """Refuses clouds with fewer distinct positions than a patch (checked before and after duplicates
+    are removed: the first check needs no device work)."""
+    if distinct < patch_size:
+        have = "but" if distinct == points else f"but only {distinct} distinct positions;"
+        raise ValueError(f"the cloud has {points} points {have} MSECNet needs at least {patch_size} (one patch); use "
+                         f"a classical estimator for tiny clouds (msecnet predict --method pca) or a denser sampling")
 
 
 def default_batch_size(device):
