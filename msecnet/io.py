@@ -8,6 +8,8 @@ never clobbered by accident.
 """
 import os
 import tempfile
+import warnings
+import zipfile
 
 import numpy as np
 
@@ -30,6 +32,7 @@ def atomic_write(path, write_fn, overwrite=False, mode="wb"):
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
     try:
+        os.chmod(tmp, _file_mode(path))  # mkstemp makes 0600 files: give the output what open() would
         with os.fdopen(fd, mode) as f:
             write_fn(f)
         os.replace(tmp, path)
@@ -39,15 +42,24 @@ def atomic_write(path, write_fn, overwrite=False, mode="wb"):
         raise
 
 
+def _file_mode(path):
+    """The permissions of the file being replaced, or those of a new file under the current umask."""
+    if os.path.exists(path):
+        return os.stat(path).st_mode & 0o7777
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
 def format_rows(array, fmt):
-    """Text of a 2-D array, one row per line, every value with `fmt` (e.g. "%.6f"). Plain `%`
+    """Text of a 2-D array, one row per line, every value with `fmt` (e.g. "%.6f"; or one per column). Plain `%`
     formatting is deterministic across platforms, which keeps generated files bit-identical."""
     array = np.asarray(array)
     if array.ndim == 1:
         array = array[:, None]
     if array.shape[0] == 0:
         return ""
-    line = " ".join([fmt] * array.shape[1]) + "\n"
+    line = " ".join([fmt] * array.shape[1] if isinstance(fmt, str) else fmt) + "\n"
     return (line * array.shape[0]) % tuple(array.ravel().tolist())
 
 
@@ -149,10 +161,13 @@ def _cache_path(path):
 
 
 def _cached_text_array(path, ncols, use_cache):
-    """PCPNet's convention: a text file `F` is cached as float32 `F.npy` next to it. A cache older
-    than its text file is rebuilt; a read-only folder just means no cache."""
+    """PCPNet's convention: a text file `F` is cached as float32 `F.npy` next to it. The cache takes
+    its text file's modification time and counts only while the two agree (an older file copied over
+    the text with `cp -p` or `rsync -a` must not be served from the cache); a read-only folder just
+    means no cache."""
     cache = _cache_path(path)
-    if use_cache and os.path.isfile(cache) and os.path.getmtime(cache) >= os.path.getmtime(path):
+    source = os.stat(path)
+    if use_cache and os.path.isfile(cache) and os.stat(cache).st_mtime_ns == source.st_mtime_ns:
         try:
             data = np.load(cache, allow_pickle=False)
             if data.ndim == 2 and data.shape[1] == ncols and data.dtype == np.float32:
@@ -163,6 +178,7 @@ def _cached_text_array(path, ncols, use_cache):
     if use_cache:
         try:
             atomic_write(cache, lambda f: np.save(f, data), overwrite=True)
+            os.utime(cache, ns=(source.st_atime_ns, source.st_mtime_ns))
         except OSError:
             pass
     return data
@@ -250,7 +266,7 @@ def _read_ply_header(f, path):
         elif words[0] == "property":
             if not elements:
                 raise CloudFormatError(f"{path}, header line {lineno}: property before any element")
-            if words[1] == "list" and len(words) == 5 and words[2] in _PLY_TYPES and words[3] in _PLY_TYPES:
+            if len(words) == 5 and words[1] == "list" and words[2] in _PLY_TYPES and words[3] in _PLY_TYPES:
                 elements[-1]["props"].append((words[4], "list", words[2], words[3]))
             elif len(words) == 3 and words[1] in _PLY_TYPES:
                 elements[-1]["props"].append((words[2], _PLY_TYPES[words[1]]))
@@ -263,15 +279,24 @@ def _read_ply_header(f, path):
     return fmt, elements
 
 
+def _read_exact(f, nbytes, path, el, record=None):
+    """`nbytes` from `f`, or an error naming the element: a count in the header larger than the file
+    is caught before the read (a corrupt count of 10**12 records must not try to allocate them)."""
+    here = f.tell()
+    left = f.seek(0, os.SEEK_END) - here
+    f.seek(here)
+    if nbytes > left:
+        where = f"in record {record} of" if record is not None else "inside"
+        raise CloudFormatError(f"{path}: the file ends {where} element {el['name']!r} (the header announces "
+                               f"{el['count']} records); the file is truncated or its header is wrong")
+    return f.read(nbytes)
+
+
 def _read_ply_binary_element(f, el, endian, path):
     props = el["props"]
     if all(p[1] != "list" for p in props):
         dtype = np.dtype([(p[0], endian + p[1]) for p in props])
-        buf = f.read(dtype.itemsize * el["count"])
-        if len(buf) < dtype.itemsize * el["count"]:
-            raise CloudFormatError(f"{path}: the file ends inside element {el['name']!r} "
-                                   f"(expected {el['count']} records)")
-        return np.frombuffer(buf, dtype=dtype)
+        return np.frombuffer(_read_exact(f, dtype.itemsize * el["count"], path, el), dtype=dtype)
     if len(props) == 1:
         # The usual face element (one list of indices): try the all-triangles layout in one read.
         name, _, count_t, item_t = props[0]
@@ -289,14 +314,11 @@ def _read_ply_binary_element(f, el, endian, path):
         for p in props:
             if p[1] == "list":
                 ct, it = np.dtype(endian + _PLY_TYPES[p[2]]), np.dtype(endian + _PLY_TYPES[p[3]])
-                head = f.read(ct.itemsize)
-                if len(head) < ct.itemsize:
-                    raise CloudFormatError(f"{path}: the file ends in record {i} of element {el['name']!r}")
-                n = int(np.frombuffer(head, ct)[0])
-                out[p[0]].append(np.frombuffer(f.read(it.itemsize * n), it).astype(np.int64))
+                n = int(np.frombuffer(_read_exact(f, ct.itemsize, path, el, i), ct)[0])
+                out[p[0]].append(np.frombuffer(_read_exact(f, it.itemsize * n, path, el, i), it).astype(np.int64))
             else:
                 t = np.dtype(endian + p[1])
-                out[p[0]].append(np.frombuffer(f.read(t.itemsize), t)[0])
+                out[p[0]].append(np.frombuffer(_read_exact(f, t.itemsize, path, el, i), t)[0])
     return out
 
 
@@ -383,71 +405,129 @@ def _ply_vertex_arrays(path, data):
 
 
 def write_ply(path, points, normals=None, binary=True, overwrite=False):
-    """PLY with float32 x y z [nx ny nz]; binary little endian unless `binary=False`."""
-    points = np.asarray(points, dtype=np.float32)
-    cols = [points] if normals is None else [points, np.asarray(normals, dtype=np.float32)]
-    table = np.ascontiguousarray(np.concatenate(cols, 1))
-    props = ["x", "y", "z"] + ([] if normals is None else ["nx", "ny", "nz"])
+    """PLY with x y z [nx ny nz]; binary little endian unless `binary=False`. Coordinates are float
+    unless float32 would round them (`coordinate_dtype`): then double."""
+    points = coordinate_dtype(points)
+    props = [(c, points.dtype) for c in "xyz"]
+    if normals is not None:
+        props += [(c, np.dtype(np.float32)) for c in ("nx", "ny", "nz")]
+        normals = np.asarray(normals, dtype=np.float32)
+    table = np.empty(len(points), dtype=[(c, t.newbyteorder("<")) for c, t in props])
+    for i, c in enumerate("xyz"):
+        table[c] = points[:, i]
+        if normals is not None:
+            table["n" + c] = normals[:, i]
     header = ("ply\nformat {} 1.0\ncomment written by msecnet\nelement vertex {}\n".format(
         "binary_little_endian" if binary else "ascii", len(table))
-        + "".join(f"property float {p}\n" for p in props) + "end_header\n")
+        + "".join(f"property {'double' if t == np.float64 else 'float'} {c}\n" for c, t in props) + "end_header\n")
 
     def write(f):
         f.write(header.encode("ascii"))
         if binary:
-            f.write(table.astype("<f4").tobytes())
+            f.write(table.tobytes())
         else:
-            f.write(format_rows(table, "%.9g").encode("ascii"))
+            f.write(_table_text(points, normals).encode("ascii"))
 
     atomic_write(path, write, overwrite=overwrite)
 
 
 # ------------------------------------------------------------------------------- any point cloud
+def coordinate_dtype(points):
+    """`points` as float32 where that keeps every value, float64 where float32 would round them
+    (georeferenced scans: float32 has ~7 digits, a UTM northing ~10)."""
+    points = np.asarray(points)
+    if points.dtype == np.float32:
+        return points
+    as_double = points.astype(np.float64)
+    as_float = as_double.astype(np.float32)
+    return as_float if np.array_equal(as_float, as_double) else as_double
+
+
+def _table_text(points, normals):
+    """Rows of points [and normals] that read back to the same values: 9 significant digits keep a
+    float32, the shortest repr a float64 (a fixed %.6f would turn a millimetre-sized cloud to zeros)."""
+    point_fmt = "%.9g" if points.dtype == np.float32 else "%r"
+    if normals is None:
+        return format_rows(points, point_fmt)
+    return format_rows(np.concatenate([points.astype(np.float64), normals], 1), [point_fmt] * 3 + ["%.9g"] * 3)
+
+
 def _check_cloud(path, points, normals):
     if points.ndim != 2 or points.shape[1] != 3:
         raise CloudFormatError(f"{path}: points must have shape (n, 3), got {points.shape}")
     if len(points) == 0:
         raise CloudFormatError(f"{path}: the cloud holds no points")
-    if not np.isfinite(points).all():
-        row = int(np.nonzero(~np.isfinite(points).all(1))[0][0])
-        raise CloudFormatError(f"{path}: point {row} has NaN or Inf coordinates; repair or remove it")
+    for what, values in (("coordinates", points), ("normal", normals)):
+        if values is not None and not np.isfinite(values).all():
+            row = int(np.nonzero(~np.isfinite(values).all(1))[0][0])
+            raise CloudFormatError(f"{path}: point {row} has NaN or Inf {what}; repair or remove it")
     if normals is not None and normals.shape != points.shape:
         raise CloudFormatError(f"{path}: normals have shape {normals.shape} but points {points.shape}")
 
 
-def read_point_cloud(path, use_cache=True):
-    """Read a cloud from .xyz/.txt/.pts (3 columns, or 6 = points + normals), .ply, .npy ((n,3) or
-    (n,6)) or .npz (arrays 'points' and optionally 'normals'). A PCPNet-style sibling `.normals`
-    file is used when the cloud itself has none. Returns (points float32 (n,3), normals or None)."""
+def _normal_columns(path, table):
+    """Columns 4-6 of a text or .npy table when they are unit vectors, else None: x y z r g b
+    (CloudCompare) and x y z i r g b (Leica .pts) are as common as x y z nx ny nz."""
+    if table.shape[1] < 6:
+        return None
+    lengths = np.linalg.norm(table[:, 3:6], axis=1)
+    if np.isfinite(lengths).all() and np.abs(lengths - 1).max() <= 0.1:
+        return table[:, 3:6]
+    warnings.warn(f"{path}: columns 4-6 are not unit vectors (lengths {np.nanmin(lengths):.3g} to "
+                  f"{np.nanmax(lengths):.3g}), so they are not read as normals", stacklevel=3)
+    return None
+
+
+def _load_numpy(path, ext):
+    """The table of a .npy file or the (points, normals) arrays of a .npz, or a CloudFormatError."""
+    try:
+        if ext == ".npy":
+            return np.load(path, allow_pickle=False)
+        with np.load(path, allow_pickle=False) as z:
+            if "points" not in z:
+                raise CloudFormatError(f"{path}: a .npz cloud needs an array named 'points' (has {', '.join(z.files)})")
+            return z["points"], (z["normals"] if "normals" in z else None)
+    except (EOFError, ValueError, OSError, zipfile.BadZipFile) as e:
+        if isinstance(e, CloudFormatError):
+            raise
+        raise CloudFormatError(f"{path}: not a readable {ext} array file ({e}); save the cloud with numpy.save "
+                               "/ numpy.savez as a numeric array") from None
+
+
+def read_point_cloud(path, use_cache=True, with_normals=True):
+    """Read a cloud from .xyz/.txt/.pts (3 columns; columns 4-6 are normals when they are unit
+    vectors), .ply, .npy ((n,3) or (n,6)) or .npz (arrays 'points' and optionally 'normals'). A
+    PCPNet-style sibling `.normals` file is used when the cloud itself has none. Returns (points
+    (n, 3) as precise as the file: float32, or float64 where float32 would round them; normals
+    float32 (n, 3) or None, always None without `with_normals`)."""
     path = os.fspath(path)
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path}: no such file")
+        raise FileNotFoundError(f"{path}: no such file" if not os.path.isdir(path) else
+                                f"{path} is a folder; give a point-cloud file")
     ext = os.path.splitext(path)[1].lower()
-    normals = None
     if ext in TEXT_EXTENSIONS:
         table = read_text_array(path)
         if table.shape[1] < 3:
             raise CloudFormatError(f"{path}: rows need at least 3 numbers (x y z), found {table.shape[1]}")
-        points = table[:, :3]
-        if table.shape[1] >= 6:
-            normals = table[:, 3:6]
+        points, normals = table[:, :3], (_normal_columns(path, table) if with_normals else None)
     elif ext == ".ply":
         points, normals = _ply_vertex_arrays(path, read_ply(path))
     elif ext == ".npy":
-        table = np.load(path, allow_pickle=False)
-        if table.ndim != 2 or table.shape[1] not in (3, 6):
-            raise CloudFormatError(f"{path}: a .npy cloud must have shape (n, 3) or (n, 6), got {table.shape}")
-        points, normals = table[:, :3], (table[:, 3:6] if table.shape[1] == 6 else None)
+        table = _load_numpy(path, ext)
+        if table.ndim != 2 or table.shape[1] not in (3, 6) or table.dtype.kind not in "fiu":
+            raise CloudFormatError(f"{path}: a .npy cloud must be a numeric array of shape (n, 3) or (n, 6), "
+                                   f"got {table.dtype} {table.shape}")
+        points, normals = table[:, :3], (_normal_columns(path, table) if with_normals else None)
     elif ext == ".npz":
-        with np.load(path, allow_pickle=False) as z:
-            if "points" not in z:
-                raise CloudFormatError(f"{path}: a .npz cloud needs an array named 'points' (has {', '.join(z.files)})")
-            points = z["points"]
-            normals = z["normals"] if "normals" in z else None
+        points, normals = _load_numpy(path, ext)
+        if points.dtype.kind not in "fiu" or (normals is not None and normals.dtype.kind not in "fiu"):
+            raise CloudFormatError(f"{path}: 'points' and 'normals' must be numeric arrays")
     else:
         raise CloudFormatError(f"{path}: unknown point-cloud extension {ext!r}; use one of {', '.join(CLOUD_EXTENSIONS)}")
-    points = np.asarray(points, dtype=np.float32)
-    if normals is None:
+    points = coordinate_dtype(points)
+    if not with_normals:
+        normals = None
+    elif normals is None:
         sibling = os.path.splitext(path)[0] + ".normals"
         if os.path.isfile(sibling):
             normals = _cached_text_array(sibling, 3, use_cache) if use_cache else read_text_array(sibling, 3)
@@ -456,25 +536,61 @@ def read_point_cloud(path, use_cache=True):
     return points, normals
 
 
+def output_paths(path):
+    """Every file `write_point_cloud(path, ..., normals)` creates: .xyz puts normals in a sibling .normals."""
+    path = os.fspath(path)
+    if os.path.splitext(path)[1].lower() == ".xyz":
+        return [path, os.path.splitext(path)[0] + ".normals"]
+    return [path]
+
+
+def check_output(output, inputs, overwrite, may_replace_inputs=False, extensions=CLOUD_EXTENSIONS):
+    """Refuse, before any (long) work, an output that a writer cannot write or must not: an extension
+    not among `extensions`, a folder, an input file (any of `inputs`, or its sibling .normals; unless
+    `may_replace_inputs` and `overwrite`), or an existing file without `overwrite`. `--overwrite` in
+    the messages is the CLI's name for `overwrite`."""
+    if os.path.splitext(output)[1].lower() not in extensions:
+        raise ValueError(f"{output}: unsupported output extension; use one of {', '.join(extensions)}")
+    taken = {os.path.realpath(p) for path in inputs if path for p in output_paths(path) + [path]}
+    for path in output_paths(output):
+        if os.path.isdir(path):
+            raise IsADirectoryError(f"{path} is a folder; give a file name for the output")
+        if os.path.realpath(path) in taken and not (may_replace_inputs and overwrite):
+            raise FileExistsError(f"{path} is an input (or its normals file); refusing to overwrite it. Choose "
+                                  "another output" + (", or pass --overwrite to replace it" if may_replace_inputs else ""))
+        if os.path.exists(path) and not overwrite:
+            raise FileExistsError(f"{path} already exists; choose another output or pass --overwrite")
+    folder = os.path.dirname(os.path.abspath(output))
+    if os.path.isdir(folder) and not os.access(folder, os.W_OK):
+        raise PermissionError(f"{folder}: no permission to write the output there; choose another folder")
+
+
 def write_point_cloud(path, points, normals=None, overwrite=False):
-    """Write a cloud in the format its extension names (.ply binary, .xyz/.txt/.pts text, .npy, .npz).
-    Text formats put normals in a PCPNet-style sibling `.normals` file for .xyz, in columns 4-6 else."""
+    """Write a cloud in the format its extension names (.ply binary, .xyz/.txt/.pts text, .npy, .npz),
+    coordinates as precise as given (float32 where it keeps them, else float64). Text formats put
+    normals in a PCPNet-style sibling `.normals` file for .xyz, in columns 4-6 else."""
     path = os.fspath(path)
     ext = os.path.splitext(path)[1].lower()
-    points = np.asarray(points, dtype=np.float32)
+    points = coordinate_dtype(points)
     normals = None if normals is None else np.asarray(normals, dtype=np.float32)
     _check_cloud(path, points, normals)
+    for existing in output_paths(path) if normals is not None and not overwrite else ():
+        if os.path.exists(existing):  # before writing either file of an .xyz pair
+            raise FileExistsError(f"{existing} already exists; refusing to overwrite it (pass overwrite=True "
+                                  "or choose another output path)")
     if ext == ".ply":
         write_ply(path, points, normals, overwrite=overwrite)
     elif ext == ".xyz":
-        write_text_array(path, points, overwrite=overwrite)
         if normals is not None:
-            write_text_array(os.path.splitext(path)[0] + ".normals", normals, overwrite=overwrite)
+            text = format_rows(normals, "%.9g")
+            atomic_write(output_paths(path)[1], lambda f: f.write(text.encode("ascii")), overwrite=overwrite)
+        text = _table_text(points, None)
+        atomic_write(path, lambda f: f.write(text.encode("ascii")), overwrite=overwrite)
     elif ext in (".txt", ".pts"):
-        write_text_array(path, points if normals is None else np.concatenate([points, normals], 1),
-                         overwrite=overwrite)
+        text = _table_text(points, normals)
+        atomic_write(path, lambda f: f.write(text.encode("ascii")), overwrite=overwrite)
     elif ext == ".npy":
-        table = points if normals is None else np.concatenate([points, normals], 1)
+        table = points if normals is None else np.concatenate([points, normals.astype(points.dtype)], 1)
         atomic_write(path, lambda f: np.save(f, table), overwrite=overwrite)
     elif ext == ".npz":
         arrays = {"points": points} if normals is None else {"points": points, "normals": normals}

@@ -55,7 +55,11 @@ def load_weights(path, device="cpu"):
             card = json.load(f)
         if card.get("sha256") and card["sha256"] != file_sha256(path):
             raise RuntimeError(f"{path} does not match the sha256 in {card_path}: the file is corrupt; reinstall msecnet")
-    blob = torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # EOFError, UnpicklingError, zip errors: torch's texts suggest unsafe loading
+        raise ValueError(f"{path} is not a readable msecnet weights file ({type(e).__name__}); give a file "
+                         "written by `msecnet export-weights` or a shipped name") from None
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
         raise ValueError(f"{path} is not an msecnet weights file ({FORMAT})")
     model = MSECNet.from_config(MSECNetConfig.from_dict(blob["config"]))

@@ -501,11 +501,25 @@ def test_cli_predict_never_overwrites_the_input(weights_file, tmp_path, capsys):
     io.write_point_cloud(source, sphere(760).numpy())
     before = open(source, "rb").read()
     assert cli_main(["predict", source, "-o", source, "--weights", weights_file, "--device", "cpu"]) == 2
-    assert "is the input" in capsys.readouterr().err and open(source, "rb").read() == before
+    assert "is an input" in capsys.readouterr().err and open(source, "rb").read() == before
     other = str(tmp_path / "taken.npy")
     np.save(other, np.zeros((3, 3)))
     assert cli_main(["predict", source, "-o", other, "--weights", weights_file]) == 2
     assert "already exists" in capsys.readouterr().err
+
+
+def test_cli_predict_keeps_georeferenced_coordinates(weights_file, tmp_path, capsys):
+    shift = np.array([512345.0, 4123456.0, 250.0])  # UTM: float32 would move points by up to 0.25
+    points = sphere(760).numpy().astype(np.float64) * 2 + shift
+    source, target = str(tmp_path / "utm.xyz"), str(tmp_path / "utm_normals.ply")
+    io.write_point_cloud(source, points)
+    assert cli_main(["predict", source, "-o", target, "--weights", weights_file, "--device", "cpu"]) == 0
+    read_points, normals = io.read_point_cloud(target)
+    np.testing.assert_array_equal(read_points, points)
+    expected = estimate_normals(points - shift, model=load_weights(weights_file), device="cpu")
+    np.testing.assert_allclose(normals, expected, atol=1e-3)
+    assert cli_main(["predict", source, "-o", str(tmp_path / "x.ply"), "--weights", source]) == 2
+    assert "not a readable msecnet weights file" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("preset,expected", [(None, "1"), ("0", "0")])

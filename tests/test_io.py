@@ -132,6 +132,102 @@ def test_ply_errors(tmp_path):
         io.read_point_cloud(tmp_path / "n.ply")
 
 
+@pytest.mark.parametrize("ext", [".ply", ".xyz", ".txt", ".npy", ".npz"])
+def test_coordinates_keep_their_precision(tmp_path, ext):
+    p, n = _cloud(200)
+    utm = p.astype(np.float64) * 3.0 + [512345.123, 4123456.789, 250.5]  # float32 would move them by ~0.1
+    tiny = (p * 1e-6).astype(np.float32)  # a fixed "%.6f" would write these as zeros
+    for name, points in (("utm", utm), ("tiny", tiny)):
+        io.write_point_cloud(tmp_path / (name + ext), points, n)
+        q, m = io.read_point_cloud(tmp_path / (name + ext))
+        assert q.dtype == points.dtype or ext in io.TEXT_EXTENSIONS  # text: the decimals as written, float64
+        np.testing.assert_array_equal(q.astype(points.dtype), points)
+        np.testing.assert_allclose(m, n, atol=1e-7)
+    if ext == ".ply":
+        assert b"property double x" in (tmp_path / "utm.ply").read_bytes()[:300]
+        assert b"property float x" in (tmp_path / "tiny.ply").read_bytes()[:300]
+
+
+def test_colour_columns_are_not_normals(tmp_path):
+    p, n = _cloud(50)
+    rgb = np.random.default_rng(1).integers(0, 256, (50, 3))
+    np.savetxt(tmp_path / "rgb.txt", np.concatenate([p, rgb], 1))
+    with pytest.warns(UserWarning, match="columns 4-6 are not unit vectors"):
+        q, m = io.read_point_cloud(tmp_path / "rgb.txt")
+    assert m is None
+    np.savetxt(tmp_path / "normals.txt", np.concatenate([p, n], 1), fmt="%.6f")
+    assert io.read_point_cloud(tmp_path / "normals.txt")[1] is not None
+    nan = n.copy()
+    nan[7] = np.nan
+    np.savez(tmp_path / "nan.npz", points=p, normals=nan)
+    with pytest.raises(io.CloudFormatError, match=r"nan\.npz: point 7 has NaN or Inf normal"):
+        io.read_point_cloud(tmp_path / "nan.npz")
+    assert io.read_point_cloud(tmp_path / "nan.npz", with_normals=False)[1] is None
+
+
+def test_corrupt_files_name_the_problem(tmp_path):
+    header = b"ply\nformat binary_little_endian 1.0\nelement vertex 1000000000000\nproperty float x\n" \
+             b"property float y\nproperty float z\nend_header\n"
+    (tmp_path / "huge.ply").write_bytes(header + bytes(120))
+    with pytest.raises(io.CloudFormatError, match="announces 1000000000000 records"):
+        io.read_point_cloud(tmp_path / "huge.ply")
+    (tmp_path / "prop.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 1\nproperty\nend_header\n1\n")
+    with pytest.raises(io.CloudFormatError, match="bad property line"):
+        io.read_point_cloud(tmp_path / "prop.ply")
+    lists = b"ply\nformat binary_little_endian 1.0\nelement vertex 2\nproperty float x\nproperty float y\n" \
+            b"property float z\nproperty list uchar float extra\nend_header\n"
+    (tmp_path / "list.ply").write_bytes(lists + np.zeros(3, "<f4").tobytes() + bytes([5]))
+    with pytest.raises(io.CloudFormatError, match="ends in record 0 of element 'vertex'"):
+        io.read_point_cloud(tmp_path / "list.ply")
+    for name, data in (("empty.npy", b""), ("empty.npz", b""), ("cut.npz", b"PK\x03\x04abc")):
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(io.CloudFormatError, match="not a readable"):
+            io.read_point_cloud(tmp_path / name)
+    np.save(tmp_path / "text.npy", np.array([["a", "b", "c"]]))
+    with pytest.raises(io.CloudFormatError, match="numeric array"):
+        io.read_point_cloud(tmp_path / "text.npy")
+    with pytest.raises(FileNotFoundError, match="is a folder"):
+        io.read_point_cloud(tmp_path)
+
+
+def test_outputs_get_ordinary_permissions(tmp_path):
+    p, _ = _cloud(20)
+    umask = os.umask(0o022)
+    try:
+        io.write_point_cloud(tmp_path / "a.ply", p)
+    finally:
+        os.umask(umask)
+    assert os.stat(tmp_path / "a.ply").st_mode & 0o777 == 0o644
+    os.chmod(tmp_path / "a.ply", 0o640)
+    io.write_point_cloud(tmp_path / "a.ply", p, overwrite=True)
+    assert os.stat(tmp_path / "a.ply").st_mode & 0o777 == 0o640
+
+
+def test_check_output_guards_every_file_a_writer_makes(tmp_path):
+    (tmp_path / "a.ply").write_bytes(b"")
+    (tmp_path / "a.normals").write_bytes(b"")
+    inputs = [str(tmp_path / "a.ply"), str(tmp_path / "a.normals")]
+    with pytest.raises(FileExistsError, match=r"a\.normals is an input"):  # a.xyz would write a.normals
+        io.check_output(str(tmp_path / "a.xyz"), inputs, overwrite=True)
+    with pytest.raises(FileExistsError, match=r"a\.ply is an input"):
+        io.check_output(str(tmp_path / "a.ply"), inputs[:1], overwrite=False, may_replace_inputs=True)
+    io.check_output(str(tmp_path / "a.ply"), inputs[:1], overwrite=True, may_replace_inputs=True)
+    with pytest.raises(ValueError, match="unsupported output extension"):
+        io.check_output(str(tmp_path / "a.png"), inputs, overwrite=False)
+    (tmp_path / "d.ply").mkdir()
+    with pytest.raises(IsADirectoryError, match="is a folder"):
+        io.check_output(str(tmp_path / "d.ply"), inputs, overwrite=True)
+
+
+def test_a_stale_cache_is_not_served(tmp_path):
+    np.savetxt(tmp_path / "s.normals", [[0, 0, 1]] * 3)
+    np.savetxt(tmp_path / "old.normals", [[1, 0, 0]] * 3)
+    os.utime(tmp_path / "old.normals", (1e9, 1e9))  # an older file, copied over with its time (cp -p)
+    assert io._cached_text_array(str(tmp_path / "s.normals"), 3, True)[0, 2] == 1  # builds the cache
+    os.replace(tmp_path / "old.normals", tmp_path / "s.normals")
+    assert io._cached_text_array(str(tmp_path / "s.normals"), 3, True)[0, 0] == 1
+
+
 # -------------------------------------------------------------------------- the genuine PCPNet files
 def test_genuine_pcpnet_files(shared_dir, tmp_path):
     folder = os.path.join(shared_dir, "data", "pcpnet")
@@ -149,7 +245,9 @@ def test_genuine_pcpnet_files(shared_dir, tmp_path):
     bunny = io.read_pcpnet_shape(folder, "bunny100k")
     assert bunny.pidx is None and bunny.normals is not None
     points, normals = io.read_point_cloud(os.path.join(folder, "bunny100k.xyz"), use_cache=False)
-    np.testing.assert_array_equal(points, bunny.points)  # sibling .normals picked up
+    assert points.dtype == np.float64  # as read: six decimals are more than float32 holds
+    np.testing.assert_array_equal(points.astype(np.float32), bunny.points)
+    # the sibling .normals is picked up
     np.testing.assert_array_equal(normals, bunny.normals)
 
 

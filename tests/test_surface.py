@@ -186,7 +186,7 @@ def test_cli_orient_then_render(tmp_path, capsys):
     assert np.all(np.einsum("ij,ij->i", oriented, read_points) > 0)
 
     assert cli.main(["orient", str(source), "-o", str(source), "--overwrite"]) == 2
-    assert "is an input file" in capsys.readouterr().err
+    assert "is an input" in capsys.readouterr().err
     write_point_cloud(tmp_path / "bare.ply", points)
     assert cli.main(["orient", str(tmp_path / "bare.ply"), "-o", str(tmp_path / "x.ply")]) == 2
     assert "has no normals; pass --normals FILE" in capsys.readouterr().err

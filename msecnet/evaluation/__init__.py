@@ -29,15 +29,17 @@ def predict_normals(points, method, k=None, device=None, query_idx=None, **model
     """Unit normals (numpy float32) of `points` by `method`: "pca"/"jet" (msecnet.baselines, k
     neighbours) or "msecnet" (msecnet.inference.estimate_normals; model_kwargs such as model=... go
     to it). With `query_idx`, only those rows are returned (classical methods compute only them)."""
-    points = np.ascontiguousarray(points, dtype=np.float32)
+    points = np.ascontiguousarray(points)
     if method in ("pca", "jet"):
         if model_kwargs:
             raise ValueError(f"{method} takes no model options (got {', '.join(model_kwargs)})")
         from ..baselines import estimate_normals_classical
+        if points.dtype != np.float32:  # centred in float64 first: float32 would round a georeferenced scan
+            points = (points - (points.min(0) / 2 + points.max(0) / 2)).astype(np.float32)
         normals = estimate_normals_classical(points, method, k, query_idx=query_idx, device=device)
         return normals.float().cpu().numpy()
     if method == "msecnet":
-        from ..inference import estimate_normals
+        from ..inference import estimate_normals  # which centres and scales float64 points itself
         normals = np.asarray(estimate_normals(points, device=device, **model_kwargs), dtype=np.float32)
         return normals if query_idx is None else normals[query_idx]
     raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")

@@ -47,6 +47,8 @@ def run_evaluate(args):
         k = DEFAULT_K[args.method]
     if args.resume and not args.out:
         raise ValueError("--resume needs --out: the folder where the interrupted run kept its scores")
+    if args.json and os.path.splitext(args.json)[1].lower() != ".json":  # it replaces what it names
+        raise ValueError(f"--json {args.json}: name the results file *.json (it and its _errors.npz are replaced)")
     done_dir = os.path.join(args.out, "clouds") if args.out else None  # each cloud's score, as it is done
     results, per_point = evaluate(args.data_dir, args.list, args.method, k, default_device(args),
                                   done_dir=done_dir, reuse=args.resume, **model_kwargs(args))

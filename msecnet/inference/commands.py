@@ -11,32 +11,10 @@ from .estimate import PRECISIONS
 from .merge import MERGES
 
 
-def _outputs(path):
-    """Every file writing `path` creates: an .xyz cloud puts its normals in a sibling .normals file."""
-    if os.path.splitext(path)[1].lower() == ".xyz":
-        return [path, os.path.splitext(path)[0] + ".normals"]
-    return [path]
-
-
-def _check_output(input_path, output, overwrite):
-    """Fail before the (long) estimate, not after it: bad extension, or a file that would be replaced."""
-    if os.path.splitext(output)[1].lower() not in io.CLOUD_EXTENSIONS:
-        raise ValueError(f"{output}: unknown output extension; use one of {', '.join(io.CLOUD_EXTENSIONS)}")
-    if overwrite:
-        return
-    inputs = {os.path.realpath(p) for p in _outputs(input_path)}
-    for path in _outputs(output):
-        if os.path.realpath(path) in inputs:
-            raise FileExistsError(f"{path} is the input (or its normals file); refusing to overwrite it. Choose "
-                                  "another -o OUTPUT, or pass --overwrite to replace it")
-        if os.path.exists(path):
-            raise FileExistsError(f"{path} already exists; choose another -o OUTPUT or pass --overwrite")
-
-
 def run_predict(args):
     output = args.output or os.path.splitext(args.input)[0] + "_normals.ply"
-    _check_output(args.input, output, args.overwrite)
-    points, _ = io.read_point_cloud(args.input)
+    io.check_output(output, [args.input], args.overwrite, may_replace_inputs=True)  # before the long estimate
+    points, _ = io.read_point_cloud(args.input, with_normals=False)
     options = model_kwargs(args)
     if args.method == "msecnet":
         options.update(precision=args.precision, batch_size=args.batch_size, merge=args.merge, seed=args.seed)

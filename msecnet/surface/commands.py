@@ -4,7 +4,7 @@ import time
 
 import numpy as np
 
-from msecnet.io import read_point_cloud, read_text_array, write_point_cloud
+from msecnet.io import CLOUD_EXTENSIONS, check_output, read_point_cloud, read_text_array, write_point_cloud
 
 from .orient import orient_normals
 
@@ -48,6 +48,7 @@ def add_commands(subparsers):
     p.add_argument("--mesh", action="store_true", help="INPUT is a triangle mesh")
     p.add_argument("--up", choices=("x", "y", "z"), default="y", help="axis drawn vertical (default y, as in PCPNet)")
     p.add_argument("--title", help="picture title")
+    p.add_argument("--overwrite", action="store_true", help="replace OUTPUT if it exists")
     p.set_defaults(func=run_render)
 
 
@@ -81,16 +82,14 @@ def _read_cloud_with_normals(args):
     return points, normals
 
 
-def _check_output(args):
-    """Refuse a bad output path before any work is done."""
-    if os.path.abspath(args.output) in (os.path.abspath(args.input), os.path.abspath(args.normals or args.input)):
-        raise ValueError(f"the output {args.output} is an input file; choose another output path")
-    if os.path.exists(args.output) and not getattr(args, "overwrite", True):
-        raise FileExistsError(f"{args.output} already exists; pass --overwrite to replace it")
+def _check_output(args, extensions):
+    """Refuse a bad output path before any work is done: never an input, even with --overwrite."""
+    inputs = [args.input, args.normals, getattr(args, "ground_truth", None)]
+    check_output(args.output, inputs, args.overwrite, extensions=extensions)
 
 
 def run_orient(args):
-    _check_output(args)
+    _check_output(args, CLOUD_EXTENSIONS)
     points, normals = _read_cloud_with_normals(args)
     start = time.perf_counter()
     oriented = orient_normals(points, normals, k=args.k, viewpoint=args.viewpoint)
@@ -103,7 +102,7 @@ def run_orient(args):
 def run_reconstruct(args):
     from .reconstruct import open3d_module, poisson_reconstruct, write_mesh
 
-    _check_output(args)
+    _check_output(args, (".ply",))
     open3d_module()  # fail on a missing extra before any work
     points, normals = _read_cloud_with_normals(args)
     if args.orient:
@@ -119,9 +118,7 @@ def run_reconstruct(args):
 def run_render(args):
     from . import render
 
-    if os.path.splitext(args.output)[1].lower() != ".png":
-        raise ValueError(f"{args.output}: render writes PNG; name the output *.png")
-    _check_output(args)
+    _check_output(args, (".png",))
     render.pyplot()  # fail on a missing extra before reading anything
     if args.mesh:
         from .reconstruct import read_mesh
