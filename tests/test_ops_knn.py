@@ -88,6 +88,20 @@ def test_degenerate_clouds_on_grid_path(device, seed, case, k):
     assert_matches_reference(queries, qoff, points, off, k)
 
 
+@pytest.mark.parametrize("k", [3, 16])
+def test_far_queries_and_extreme_extents(device, seed, k):
+    """A query ~1e9 cell widths off the grid overflowed the int32 cell coordinate (a crash for k <= 9,
+    an endless ring walk above); extents whose float geometry overflows or underflows (1e30 in
+    float64, 1e-38) crashed or pruned true neighbours: they now get one cell, i.e. brute force."""
+    ref, roff = packed_cloud([4500], device)
+    far = torch.tensor([[1e9, 0.0, 0.0], [-1e9, 3e8, 0.5], [0.5, 0.5, 0.5]], device=device)
+    assert_matches_reference(far, segment_offsets([3], device), ref, roff, k)
+    cases = [(torch.float32, 1e-38)] + ([(torch.float64, 1e30), (torch.float64, 1e-38)] if device == "cpu" else [])
+    for dtype, scale in cases:
+        points, off = packed_cloud([4500], device, dtype=dtype, scale=scale)
+        assert_matches_reference(points[:300], segment_offsets([300], device), points, off, k)
+
+
 def test_large_cloud_grid_path(device, seed):
     n = 60000
     points = torch.rand(n, 3, device=device)

@@ -29,6 +29,8 @@ C10_HOST_DEVICE inline int64_t max_cells(int64_t n, int64_t ppc) {
   return 2 * (n / ppc) + 8;
 }
 
+constexpr double kMaxExtent = 1e15, kMinExtent = 1e-15;
+
 struct Shape {
   float origin[3];
   float h, inv_h;
@@ -60,6 +62,14 @@ C10_HOST_DEVICE inline Shape make_shape(const float lo[3], const float hi[3], in
   }
   double emax = ext[0] > ext[1] ? ext[0] : ext[1];
   emax = emax > ext[2] ? emax : ext[2];
+  // One cell (no pruning, brute force) where float geometry cannot be trusted: NaN/Inf or extents
+  // whose squares overflow float (the gaps are squared in float) or whose 1 / h would.
+  if (!(ext[0] <= kMaxExtent && ext[1] <= kMaxExtent && ext[2] <= kMaxExtent) || (emax > 0.0 && emax < kMinExtent)) {
+    for (int a = 0; a < 3; ++a) { s.origin[a] = 0.0f; s.dims[a] = 1; }
+    s.h = 1.0f;
+    s.inv_h = 0.0f;  // every point in cell 0
+    return s;
+  }
   if (!(h > 0.0)) h = emax > 0.0 ? emax : 1.0;
   // Grow the edge until the count fits the allocation (floor(e / h) + 1 cells per axis).
   for (int iter = 0; iter < 64; ++iter) {
@@ -77,11 +87,11 @@ C10_HOST_DEVICE inline Shape make_shape(const float lo[3], const float hi[3], in
   return s;
 }
 
+// Clamped in float before the cast: a query far outside the grid (c >= 2^31) must not overflow int.
 C10_HOST_DEVICE inline int32_t cell_coord(const Shape& s, int a, float x) {
   const float c = (x - s.origin[a]) * s.inv_h;
   if (!(c > 0.0f)) return 0;
-  const int32_t i = (int32_t)c;
-  return i >= s.dims[a] ? s.dims[a] - 1 : i;
+  return c >= (float)s.dims[a] ? s.dims[a] - 1 : (int32_t)c;
 }
 
 C10_HOST_DEVICE inline int64_t cell_id(const Shape& s, int32_t x, int32_t y, int32_t z) {
