@@ -3,6 +3,7 @@ pointops calls, on a small Point-Transformer-style block over a packed batch of 
 different sizes; plus the quirks the drop-in reproduces (int32 outputs, short-segment fill)."""
 import contextlib
 
+import pytest
 import torch
 
 import msecnet.ops as mops
@@ -107,3 +108,13 @@ def test_grouping_without_xyz_and_backward(device, seed):
     torch.testing.assert_close(grouped, feat[nbr.long()])
     torch.testing.assert_close(pointops.grouping(feat, nbr), grouped)
     assert torch.autograd.gradcheck(lambda f: pointops.grouping(f, nbr), (feat,))
+
+
+def test_offsets_that_int_would_change_are_refused():
+    xyz = torch.rand(10, 3)
+    with pytest.raises(TypeError, match="must hold integers"):
+        pointops.furthestsampling(xyz, torch.tensor([4.9, 10.0]), torch.tensor([2, 5], dtype=torch.int32))
+    with pytest.raises(ValueError, match="past 2\\*\\*31 - 1"):
+        pointops.furthestsampling(xyz, torch.tensor([4, 10 + 2**32]), torch.tensor([2, 5]))
+    idx, _ = pointops.knnquery(3, xyz, None, torch.tensor([4, 10]), torch.tensor([4, 10]))  # int64 is fine
+    assert idx.shape == (10, 3)

@@ -78,6 +78,16 @@ def test_inverse_distance_weights():
     torch.testing.assert_close(w[0, :2], raw[0] / raw[0].sum())
     assert w[0, 2] == 0 and w[1, 0] > 0.999999  # a coincident point takes (almost) all the weight
     torch.testing.assert_close(w.sum(1), torch.ones(2))
+    assert torch.equal(mops.inverse_distance_weights(torch.full((1, 3), float("inf"))), torch.zeros(1, 3))
+
+
+def test_queries_of_an_empty_segment_get_zeros_on_both_backends(device):
+    query, ref, feat = torch.rand(4, 3, device=device), torch.rand(3, 3, device=device), torch.rand(3, 2, device=device)
+    qoff, roff = (torch.tensor(o, dtype=torch.int32, device=device) for o in ([2, 4], [3, 3]))
+    out = mops.three_nn_interpolate_packed(query, qoff, ref, roff, feat)
+    with mops.use_backend("reference"):
+        want = mops.three_nn_interpolate_packed(query, qoff, ref, roff, feat)
+    assert torch.equal(out[2:], torch.zeros(2, 2, device=device)) and torch.allclose(out, want)
 
 
 def test_three_nn_interpolate_dense(device, seed):
@@ -115,3 +125,13 @@ def test_errors_name_the_problem(device):
     else:
         with pytest.raises(ValueError, match="one device"):
             mops.interpolate(feat, idx.cpu(), w)
+
+
+def test_double_backward_raises():
+    """The backward kernels are not differentiable: a second derivative must fail, not be None."""
+    feat = torch.rand(3, 2, dtype=torch.float64, requires_grad=True)
+    weight = torch.rand(1, 2, dtype=torch.float64, requires_grad=True)
+    out = mops.interpolate(feat, torch.tensor([[0, 1]]), weight)
+    grad_weight, = torch.autograd.grad(out.sum(), weight, create_graph=True)
+    with pytest.raises(RuntimeError, match="no double backward"):
+        torch.autograd.grad(grad_weight.sum(), feat)

@@ -33,6 +33,17 @@ def _ref_segment_starts(new_offset, offset, rows):
     return starts[seg]
 
 
+def _int32(name, offset):
+    """pointops' offsets as int32, refusing what `.int()` would change silently: float offsets
+    (truncated) and int64 values past 2**31 - 1 (wrapped)."""
+    if offset.dtype.is_floating_point or offset.is_complex() or offset.dtype == torch.bool:
+        raise TypeError(f"{name} must hold integers (cumulative segment ends), got {offset.dtype}")
+    if offset.dtype != torch.int32 and offset.numel() and not torch.compiler.is_compiling():
+        if int(offset.max()) > torch.iinfo(torch.int32).max:
+            raise ValueError(f"{name} holds values past 2**31 - 1; clouds that large are not supported")
+    return offset.int()
+
+
 def _take_rows(x, idx):
     """x[idx] for an int index of any shape, through msecnet's gather (deterministic backward)."""
     flat = idx.reshape(-1, 1).long()
@@ -43,7 +54,8 @@ def _take_rows(x, idx):
 def furthestsampling(xyz, offset, new_offset):
     """FPS per segment; returns (new_offset[-1],) int32 global indices."""
     total = int(new_offset[-1]) if new_offset.numel() else 0  # pointops reads it back too
-    return _ops.fps(xyz, offset.int(), new_offset.int(), start=0, total_samples=total).int()
+    return _ops.fps(xyz, _int32("offset", offset), _int32("new_offset", new_offset), start=0,
+                    total_samples=total).int()
 
 
 def knnquery(nsample, xyz, new_xyz, offset, new_offset):
@@ -52,7 +64,8 @@ def knnquery(nsample, xyz, new_xyz, offset, new_offset):
     if new_xyz is None:
         new_xyz = xyz
     with torch.no_grad():
-        idx, dist2 = _ops.knn(new_xyz.contiguous(), new_offset.int(), xyz.contiguous(), offset.int(), nsample)
+        idx, dist2 = _ops.knn(new_xyz.contiguous(), _int32("new_offset", new_offset), xyz.contiguous(),
+                              _int32("offset", offset), nsample)
         missing = idx < 0
         starts = _ref_segment_starts(new_offset, offset, new_xyz.shape[0]).unsqueeze(1)
         idx = torch.where(missing, starts, idx)

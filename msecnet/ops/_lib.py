@@ -34,5 +34,16 @@ def register_fake(name):
 
 
 def register_autograd(name, backward, setup_context):
+    """torch.library.register_autograd for msecnet::name, whose backward kernel msecnet::name_backward
+    is not differentiable itself: a double backward through it raises instead of autograd's silent
+    None gradients (with only a deprecation warning)."""
     if _LOAD_ERROR is None:
         torch.library.register_autograd("msecnet::" + name, backward, setup_context=setup_context)
+        torch.library.register_autograd("msecnet::" + name + "_backward", _no_double_backward(name))
+
+
+def _no_double_backward(name):
+    def backward(ctx, *grads):
+        raise RuntimeError(f"msecnet.{name} has no double backward (its backward kernel is not differentiable); "
+                           "for higher-order gradients use the pure-PyTorch ops: msecnet.ops.use_backend('reference')")
+    return backward

@@ -20,9 +20,11 @@ def interpolate_reference(feat, idx, weight):
 
 
 def inverse_distance_weights(dist2):
-    """Weights 1/(d + 1e-8), normalised per row; +inf distances (missing neighbours) get weight 0."""
+    """Weights 1/(d + 1e-8), normalised per row; +inf distances (missing neighbours) get weight 0,
+    and a row with no neighbour at all (a query whose reference segment is empty) all zeros."""
     w = 1.0 / (torch.sqrt(dist2.float()) + EPS)
-    return (w / w.sum(-1, keepdim=True)).to(dist2.dtype)
+    total = w.sum(-1, keepdim=True)
+    return torch.where(total > 0, w / total, 0.0).to(dist2.dtype)
 
 
 def _check_interpolate(feat, idx, weight):
