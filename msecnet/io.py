@@ -88,18 +88,28 @@ def _first_bad_line(path, ncols):
                 try:
                     float(field)
                 except ValueError:
-                    return lineno, f"field {pos} is not a number: {field!r}"
+                    hint = ("; separate values by spaces or tabs, not commas" if "," in field else
+                            "; a header line? start it with '#'" if lineno == 1 else "")
+                    return lineno, f"field {pos} is not a number: {field!r}{hint}"
     return None, "inconsistent number of columns"
 
 
-def read_text_array(path, ncols=None, dtype=np.float64):
-    """Whitespace-separated numbers, one row per line ('#' comments and blank lines ignored). With
-    `ncols`, the first `ncols` columns of every row are returned and fewer is an error."""
+def _pts_count_line(path):
+    """1 when the first line of a Leica .pts file is its point count (a lone integer), else 0."""
+    with open(path, "r", errors="replace") as f:
+        first = f.readline().split()
+    return int(len(first) == 1 and first[0].isdigit())
+
+
+def read_text_array(path, ncols=None, dtype=np.float64, skiprows=0):
+    """Whitespace-separated numbers, one row per line ('#' comments and blank lines ignored), after
+    `skiprows` lines. With `ncols`, the first `ncols` columns of every row are returned and fewer is
+    an error."""
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path}: no such file")
     try:
-        data = np.loadtxt(path, dtype=np.float64, comments="#", ndmin=2)
+        data = np.loadtxt(path, dtype=np.float64, comments="#", ndmin=2, skiprows=skiprows)
     except ValueError:
         lineno, why = _first_bad_line(path, ncols)
         where = f"line {lineno}" if lineno else "somewhere"
@@ -506,7 +516,7 @@ def read_point_cloud(path, use_cache=True, with_normals=True):
                                 f"{path} is a folder; give a point-cloud file")
     ext = os.path.splitext(path)[1].lower()
     if ext in TEXT_EXTENSIONS:
-        table = read_text_array(path)
+        table = read_text_array(path, skiprows=_pts_count_line(path) if ext == ".pts" else 0)
         if table.shape[1] < 3:
             raise CloudFormatError(f"{path}: rows need at least 3 numbers (x y z), found {table.shape[1]}")
         points, normals = table[:, :3], (_normal_columns(path, table) if with_normals else None)

@@ -165,6 +165,22 @@ def test_colour_columns_are_not_normals(tmp_path):
     assert io.read_point_cloud(tmp_path / "nan.npz", with_normals=False)[1] is None
 
 
+def test_leica_pts_and_hints_for_csv_and_headers(tmp_path):
+    p, _ = _cloud(30)
+    rows = np.concatenate([p, np.full((30, 1), -1200), np.full((30, 3), 128)], 1)  # x y z intensity r g b
+    np.savetxt(tmp_path / "scan.pts", rows, header="30", comments="")
+    with pytest.warns(UserWarning, match="not unit vectors"):
+        q, m = io.read_point_cloud(tmp_path / "scan.pts")
+    np.testing.assert_allclose(q, p, atol=1e-6)
+    assert m is None
+    np.savetxt(tmp_path / "c.txt", p, delimiter=",")
+    with pytest.raises(io.CloudFormatError, match="not commas"):
+        io.read_point_cloud(tmp_path / "c.txt")
+    np.savetxt(tmp_path / "h.txt", p, header="x y z", comments="")
+    with pytest.raises(io.CloudFormatError, match="line 1: .*a header line\\? start it with '#'"):
+        io.read_point_cloud(tmp_path / "h.txt")
+
+
 def test_corrupt_files_name_the_problem(tmp_path):
     header = b"ply\nformat binary_little_endian 1.0\nelement vertex 1000000000000\nproperty float x\n" \
              b"property float y\nproperty float z\nend_header\n"
