@@ -125,6 +125,12 @@ def test_errors_name_the_problem(device):
     else:
         with pytest.raises(ValueError, match="one device"):
             mops.interpolate(feat, idx.cpu(), w)
+    query, ref = torch.rand(2, 4, 3, device=device), torch.rand(2, 5, 3, device=device)
+    with pytest.raises(ValueError, match=r"feat must be \(B, N, C\) = \(2, 5, C\)"):
+        mops.three_nn_interpolate(query, ref, torch.rand(1, 10, 2, device=device))  # reshapes to the same size
+    qoff, roff = (torch.tensor([n], dtype=torch.int32, device=device) for n in (8, 10))
+    with pytest.raises(ValueError, match="one row per ref_xyz row"):
+        mops.three_nn_interpolate_packed(query.reshape(8, 3), qoff, ref.reshape(10, 3), roff, torch.rand(9, 2, device=device))
 
 
 def test_double_backward_raises():

@@ -51,6 +51,9 @@ def interpolate(feat, idx, weight):
 def three_nn_interpolate(query_xyz, ref_xyz, feat, k=3):
     """Carry dense features feat (B, N, C) at ref_xyz (B, N, 3) onto query_xyz (B, M, 3)."""
     batch, m, _ = query_xyz.shape
+    if feat.dim() != 3 or feat.shape[:2] != ref_xyz.shape[:2]:  # a reshape would accept (1, B*N, C)
+        raise ValueError(f"feat must be (B, N, C) = ({ref_xyz.shape[0]}, {ref_xyz.shape[1]}, C) like ref_xyz, "
+                         f"got shape {tuple(feat.shape)}")
     rows, dist2 = knn_dense_rows(query_xyz, ref_xyz, k)
     out = interpolate(feat.reshape(batch * ref_xyz.shape[1], -1), rows, inverse_distance_weights(dist2).to(feat.dtype))
     return out.view(batch, m, -1)
@@ -58,6 +61,9 @@ def three_nn_interpolate(query_xyz, ref_xyz, feat, k=3):
 
 def three_nn_interpolate_packed(query_xyz, query_offsets, ref_xyz, ref_offsets, feat, k=3):
     """Packed form of `three_nn_interpolate`."""
+    if feat.dim() != 2 or feat.shape[0] != ref_xyz.shape[0]:
+        raise ValueError(f"feat must be (n, C) with one row per ref_xyz row ({ref_xyz.shape[0]}), got shape "
+                         f"{tuple(feat.shape)}")
     idx, dist2 = knn(query_xyz, query_offsets, ref_xyz, ref_offsets, k)
     return interpolate(feat, idx, inverse_distance_weights(dist2).to(feat.dtype))
 
