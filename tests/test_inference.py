@@ -508,6 +508,15 @@ def test_cli_predict_never_overwrites_the_input(weights_file, tmp_path, capsys):
     assert "already exists" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("option, message", [(["--device", "gpu"], "unknown device 'gpu'; use cpu, cuda"),
+                                             (["--batch-size", "0"], "expected a positive whole number, got '0'"),
+                                             (["--method", "pca", "--k", "-3"], "positive whole number, got '-3'")])
+def test_cli_options_are_checked_by_the_parser(option, message, tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        cli_main(["predict", str(tmp_path / "any.ply"), *option])
+    assert message in capsys.readouterr().err
+
+
 def test_cli_predict_keeps_georeferenced_coordinates(weights_file, tmp_path, capsys):
     shift = np.array([512345.0, 4123456.0, 250.0])  # UTM: float32 would move points by up to 0.25
     points = sphere(760).numpy().astype(np.float64) * 2 + shift

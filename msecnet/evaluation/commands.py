@@ -1,17 +1,36 @@
 """`msecnet evaluate` (the field's protocol, Table 1 + pictures), and the method options that
 `msecnet predict` (msecnet.inference.commands) shares; both go through `predict_normals`."""
+import argparse
 import os
 
 from . import METHODS, evaluate
+
+
+def device_name(text):
+    """argparse type of --device: a name torch knows, said plainly rather than torch's list of 20 types."""
+    import torch
+    try:
+        torch.device(text)
+    except RuntimeError:
+        raise argparse.ArgumentTypeError(f"unknown device {text!r}; use cpu, cuda or cuda:N") from None
+    return text
+
+
+def positive_int(text):
+    """argparse type of counts such as --batch-size and --k."""
+    value = int(text) if text.lstrip("-").isdigit() else None
+    if value is None or value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive whole number, got {text!r}")
+    return value
 
 
 def add_method_arguments(parser):
     """--method / --k / --device / --weights, shared by evaluate and predict."""
     parser.add_argument("--method", choices=METHODS, default="msecnet",
                         help="msecnet (the network), pca or jet (classical, through our kNN)")
-    parser.add_argument("--k", type=int, default=None,
+    parser.add_argument("--k", type=positive_int, default=None,
                         help="neighbours for pca/jet (default 16; the literature uses 18/112/450)")
-    parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 ... (default: CUDA when available)")
+    parser.add_argument("--device", type=device_name, default=None, help="cpu, cuda, cuda:1 ... (default: CUDA when available)")
     parser.add_argument("--weights", default=None, help="msecnet weights: a file or a shipped model name (default: the best shipped one)")
 
 

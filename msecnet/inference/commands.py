@@ -6,7 +6,7 @@ import time
 
 from .. import io
 from ..evaluation import predict_normals
-from ..evaluation.commands import add_method_arguments, default_device, model_kwargs
+from ..evaluation.commands import add_method_arguments, default_device, model_kwargs, positive_int
 from .estimate import PRECISIONS
 from .merge import MERGES
 
@@ -45,7 +45,7 @@ def add_commands(subparsers):
     add_method_arguments(p)
     p.add_argument("--precision", choices=sorted(PRECISIONS), default="fp32",
                    help="msecnet compute precision: fp32 (default), tf32, bf16 or fp16 (the last two on CUDA only)")
-    p.add_argument("--batch-size", type=int, default=None,
+    p.add_argument("--batch-size", type=positive_int, default=None,
                    help="patches per forward pass (default 128 on CUDA, 16 on the CPU); lower it if the GPU "
                         "runs out of memory")
     p.add_argument("--merge", choices=sorted(MERGES), default="ema",
