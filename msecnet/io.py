@@ -109,7 +109,9 @@ def read_text_array(path, ncols=None, dtype=np.float64, skiprows=0):
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path}: no such file")
     try:
-        data = np.loadtxt(path, dtype=np.float64, comments="#", ndmin=2, skiprows=skiprows)
+        with warnings.catch_warnings():  # an empty file: numpy warns, then our error says it better
+            warnings.simplefilter("ignore", UserWarning)
+            data = np.loadtxt(path, dtype=np.float64, comments="#", ndmin=2, skiprows=skiprows)
     except ValueError:
         lineno, why = _first_bad_line(path, ncols)
         where = f"line {lineno}" if lineno else "somewhere"
@@ -276,6 +278,9 @@ def _read_ply_header(f, path):
         elif words[0] == "property":
             if not elements:
                 raise CloudFormatError(f"{path}, header line {lineno}: property before any element")
+            if words[-1] in (prop[0] for prop in elements[-1]["props"]):
+                raise CloudFormatError(f"{path}, header line {lineno}: element {elements[-1]['name']!r} has two "
+                                       f"properties named {words[-1]!r}")
             if len(words) == 5 and words[1] == "list" and words[2] in _PLY_TYPES and words[3] in _PLY_TYPES:
                 elements[-1]["props"].append((words[4], "list", words[2], words[3]))
             elif len(words) == 3 and words[1] in _PLY_TYPES:

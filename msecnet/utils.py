@@ -1,4 +1,5 @@
 """Small shared helpers."""
+import argparse
 import hashlib
 import sys
 
@@ -53,3 +54,21 @@ class _NoBar:
 
     def __exit__(self, *exc):
         return False
+
+
+def device_name(text):
+    """argparse type of --device: a name torch knows, said plainly rather than torch's list of 20 types."""
+    import torch
+    try:
+        torch.device(text)
+    except RuntimeError:
+        raise argparse.ArgumentTypeError(f"unknown device {text!r}; use cpu, cuda or cuda:N") from None
+    return text
+
+
+def positive_int(text):
+    """argparse type of counts such as --batch-size and --k."""
+    value = int(text) if text.lstrip("-").isdigit() else None
+    if value is None or value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive whole number, got {text!r}")
+    return value

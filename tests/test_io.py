@@ -187,6 +187,10 @@ def test_corrupt_files_name_the_problem(tmp_path):
     (tmp_path / "huge.ply").write_bytes(header + bytes(120))
     with pytest.raises(io.CloudFormatError, match="announces 1000000000000 records"):
         io.read_point_cloud(tmp_path / "huge.ply")
+    (tmp_path / "two.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\n"
+                                       b"property float x\nend_header\n1 2\n")
+    with pytest.raises(io.CloudFormatError, match="two properties named 'x'"):
+        io.read_point_cloud(tmp_path / "two.ply")
     (tmp_path / "prop.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 1\nproperty\nend_header\n1\n")
     with pytest.raises(io.CloudFormatError, match="bad property line"):
         io.read_point_cloud(tmp_path / "prop.ply")

@@ -1,5 +1,6 @@
 """msecnet::knn against its pure-PyTorch reference (exact equality, ties to the lowest index), on
 the brute-force and grid paths, on the CPU and (where present) CUDA."""
+import numpy as np
 import pytest
 import torch
 
@@ -278,8 +279,10 @@ def test_python_errors(device):
         knn(points, off, bad, off, 3)
     with pytest.raises(ValueError, match=r"shape \(n, 3\)"):
         knn(points[:, :2], off, points, off, 3)
-    with pytest.raises(ValueError, match="k must be a positive integer"):
-        knn(points, off, points, off, 0)
+    for k in (0, True, 2.0):
+        with pytest.raises(ValueError, match="k must be a positive integer"):
+            knn(points, off, points, off, k)
+    assert torch.equal(knn(points, off, points, off, np.int64(3))[0], knn(points, off, points, off, 3)[0])
     with pytest.raises(TypeError, match="must be int32"):
         knn(points, off.long(), points, off, 3)
     with pytest.raises(ValueError, match="segments"):

@@ -1,27 +1,9 @@
 """`msecnet evaluate` (the field's protocol, Table 1 + pictures), and the method options that
 `msecnet predict` (msecnet.inference.commands) shares; both go through `predict_normals`."""
-import argparse
 import os
 
+from ..utils import device_name, positive_int
 from . import METHODS, evaluate
-
-
-def device_name(text):
-    """argparse type of --device: a name torch knows, said plainly rather than torch's list of 20 types."""
-    import torch
-    try:
-        torch.device(text)
-    except RuntimeError:
-        raise argparse.ArgumentTypeError(f"unknown device {text!r}; use cpu, cuda or cuda:N") from None
-    return text
-
-
-def positive_int(text):
-    """argparse type of counts such as --batch-size and --k."""
-    value = int(text) if text.lstrip("-").isdigit() else None
-    if value is None or value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive whole number, got {text!r}")
-    return value
 
 
 def add_method_arguments(parser):

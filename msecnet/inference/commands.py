@@ -6,7 +6,8 @@ import time
 
 from .. import io
 from ..evaluation import predict_normals
-from ..evaluation.commands import add_method_arguments, default_device, model_kwargs, positive_int
+from ..evaluation.commands import add_method_arguments, default_device, model_kwargs
+from ..utils import positive_int
 from .estimate import PRECISIONS
 from .merge import MERGES
 

@@ -6,6 +6,8 @@ sets coincide. When a segment has fewer than k reference points the remaining sl
 and distance +inf. Distances are float32 for half/bfloat16/float32 input and float64 for float64.
 No k limit and no N x N matrix: memory is bounded by the output.
 """
+import numbers
+
 import torch
 
 from . import _backend, _checks
@@ -54,7 +56,8 @@ def knn(query, query_offsets, ref, ref_offsets, k):
 
 
 def _check_k(k):
-    if not isinstance(k, int) or k <= 0:
+    # numpy integers are fine (torch takes them); True is an int to Python but surely a mistake here
+    if not isinstance(k, numbers.Integral) or isinstance(k, bool) or k <= 0:
         raise ValueError(f"k must be a positive integer, got {k!r}")
 
 

@@ -6,6 +6,7 @@ import numpy as np
 
 from msecnet.io import CLOUD_EXTENSIONS, check_output, read_point_cloud, read_text_array, write_point_cloud
 
+from ..utils import positive_int
 from .orient import orient_normals
 
 
@@ -55,7 +56,8 @@ def add_commands(subparsers):
 def _cloud_arguments(p):
     p.add_argument("input", help="cloud with normals (PLY with nx ny nz, .xyz with a sibling .normals, ...)")
     p.add_argument("--normals", metavar="FILE", help="normals for INPUT, one row per point, if INPUT has none")
-    p.add_argument("-k", type=int, default=10, help="neighbours per point in the orientation graph (default 10)")
+    p.add_argument("-k", "--k", type=positive_int, default=10,
+                   help="neighbours per point in the orientation graph (default 10)")
 
 
 def read_normals(path, num_points):
