@@ -25,9 +25,8 @@ class CloudFormatError(ValueError):
 def atomic_write(path, write_fn, overwrite=False, mode="wb"):
     """Call write_fn(file) on a temporary file next to `path`, then rename it into place."""
     path = os.fspath(path)
-    if os.path.exists(path) and not overwrite:
-        raise FileExistsError(f"{path} already exists; refusing to overwrite it (pass overwrite=True "
-                              "or choose another output path)")
+    if not overwrite:
+        _refuse_existing(path)
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
@@ -40,6 +39,17 @@ def atomic_write(path, write_fn, overwrite=False, mode="wb"):
         if os.path.exists(tmp):
             os.remove(tmp)
         raise
+
+
+def _refuse_existing(path):
+    if os.path.exists(path):
+        raise FileExistsError(f"{path} already exists; refusing to overwrite it (pass overwrite=True "
+                              "or choose another output path)")
+
+
+def write_text(path, text, overwrite=False):
+    """ASCII `text` written atomically (see `atomic_write`)."""
+    atomic_write(path, lambda f: f.write(text.encode("ascii")), overwrite=overwrite)
 
 
 def _file_mode(path):
@@ -67,7 +77,7 @@ def write_text_array(path, array, fmt="%.6f", overwrite=False, newline="\n"):
     text = format_rows(array, fmt)
     if newline != "\n":
         text = text.replace("\n", newline)
-    atomic_write(path, lambda f: f.write(text.encode("ascii")), overwrite=overwrite)
+    write_text(path, text, overwrite=overwrite)
 
 
 # ----------------------------------------------------------------------------------------- reading
@@ -160,8 +170,7 @@ def read_list(path):
 
 def write_list(path, names, overwrite=False):
     """Write a list file with CRLF endings, as the official PCPNet lists have."""
-    text = "".join(f"{n}\r\n" for n in names)
-    atomic_write(path, lambda f: f.write(text.encode("ascii")), overwrite=overwrite)
+    write_text(path, "".join(f"{n}\r\n" for n in names), overwrite=overwrite)
 
 
 # ------------------------------------------------------------------------------------ PCPNet layout
@@ -294,13 +303,11 @@ def _read_ply_header(f, path):
     return fmt, elements
 
 
-def _read_exact(f, nbytes, path, el, record=None):
-    """`nbytes` from `f`, or an error naming the element: a count in the header larger than the file
-    is caught before the read (a corrupt count of 10**12 records must not try to allocate them)."""
-    here = f.tell()
-    left = f.seek(0, os.SEEK_END) - here
-    f.seek(here)
-    if nbytes > left:
+def _read_exact(f, nbytes, end, path, el, record=None):
+    """`nbytes` from `f` (whose size is `end`), or an error naming the element: a count in the header
+    larger than the file is caught before the read (a corrupt count of 10**12 records must not try
+    to allocate them)."""
+    if nbytes > end - f.tell():
         where = f"in record {record} of" if record is not None else "inside"
         raise CloudFormatError(f"{path}: the file ends {where} element {el['name']!r} (the header announces "
                                f"{el['count']} records); the file is truncated or its header is wrong")
@@ -309,9 +316,10 @@ def _read_exact(f, nbytes, path, el, record=None):
 
 def _read_ply_binary_element(f, el, endian, path):
     props = el["props"]
+    end = os.fstat(f.fileno()).st_size
     if all(p[1] != "list" for p in props):
         dtype = np.dtype([(p[0], endian + p[1]) for p in props])
-        return np.frombuffer(_read_exact(f, dtype.itemsize * el["count"], path, el), dtype=dtype)
+        return np.frombuffer(_read_exact(f, dtype.itemsize * el["count"], end, path, el), dtype=dtype)
     if len(props) == 1:
         # The usual face element (one list of indices): try the all-triangles layout in one read.
         name, _, count_t, item_t = props[0]
@@ -329,11 +337,11 @@ def _read_ply_binary_element(f, el, endian, path):
         for p in props:
             if p[1] == "list":
                 ct, it = np.dtype(endian + _PLY_TYPES[p[2]]), np.dtype(endian + _PLY_TYPES[p[3]])
-                n = int(np.frombuffer(_read_exact(f, ct.itemsize, path, el, i), ct)[0])
-                out[p[0]].append(np.frombuffer(_read_exact(f, it.itemsize * n, path, el, i), it).astype(np.int64))
+                n = int(np.frombuffer(_read_exact(f, ct.itemsize, end, path, el, i), ct)[0])
+                out[p[0]].append(np.frombuffer(_read_exact(f, it.itemsize * n, end, path, el, i), it).astype(np.int64))
             else:
                 t = np.dtype(endian + p[1])
-                out[p[0]].append(np.frombuffer(_read_exact(f, t.itemsize, path, el, i), t)[0])
+                out[p[0]].append(np.frombuffer(_read_exact(f, t.itemsize, end, path, el, i), t)[0])
     return out
 
 
@@ -590,20 +598,15 @@ def write_point_cloud(path, points, normals=None, overwrite=False):
     normals = None if normals is None else np.asarray(normals, dtype=np.float32)
     _check_cloud(path, points, normals)
     for existing in output_paths(path) if normals is not None and not overwrite else ():
-        if os.path.exists(existing):  # before writing either file of an .xyz pair
-            raise FileExistsError(f"{existing} already exists; refusing to overwrite it (pass overwrite=True "
-                                  "or choose another output path)")
+        _refuse_existing(existing)  # before writing either file of an .xyz pair
     if ext == ".ply":
         write_ply(path, points, normals, overwrite=overwrite)
     elif ext == ".xyz":
         if normals is not None:
-            text = format_rows(normals, "%.9g")
-            atomic_write(output_paths(path)[1], lambda f: f.write(text.encode("ascii")), overwrite=overwrite)
-        text = _table_text(points, None)
-        atomic_write(path, lambda f: f.write(text.encode("ascii")), overwrite=overwrite)
+            write_text_array(output_paths(path)[1], normals, fmt="%.9g", overwrite=overwrite)
+        write_text(path, _table_text(points, None), overwrite=overwrite)
     elif ext in (".txt", ".pts"):
-        text = _table_text(points, normals)
-        atomic_write(path, lambda f: f.write(text.encode("ascii")), overwrite=overwrite)
+        write_text(path, _table_text(points, normals), overwrite=overwrite)
     elif ext == ".npy":
         table = points if normals is None else np.concatenate([points, normals.astype(points.dtype)], 1)
         atomic_write(path, lambda f: np.save(f, table), overwrite=overwrite)
