@@ -306,3 +306,15 @@ def test_cli_compile_switch(data_dir, tmp_path, monkeypatch):
     for flags in ([], ["--compile"], ["--no-compile"]):
         assert main(["train", data_dir, "--out", str(tmp_path / "run"), *flags]) == 0
     assert seen == [None, True, False]  # not given: the trainer decides by the device
+
+
+@pytest.mark.parametrize("option, value", [("batch_size", 0), ("batch_size", -4), ("epochs", 0), ("epochs", -1),
+                                           ("log_every", 0), ("val_patches", 0), ("patch_size", 0),
+                                           ("centers_per_epoch", 0), ("max_steps", -3)])
+def test_non_positive_counts_are_refused_by_name(data_dir, tmp_path, option, value):
+    # they used to train zero steps and report "done", or fail with ZeroDivisionError / range() / TypeError
+    flag = "--" + option.replace("_", "-")
+    with pytest.raises(ValueError, match=f"{option} \\({flag}\\) must be a positive integer, got {value}"):
+        _config(data_dir, tmp_path / "run", **{option: value})
+    assert not os.path.exists(tmp_path / "run")
+

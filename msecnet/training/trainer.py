@@ -65,6 +65,15 @@ class TrainConfig:
     model_options: dict = field(default_factory=dict)  # further MSECNetConfig fields (ablations)
     show_progress: Optional[bool] = None
 
+    def __post_init__(self):
+        # refused here, before any data loads: zero or negative counts otherwise train nothing and report
+        # "done", or fail deep in the loop (a zero batch, a modulo by log_every, an empty validation set)
+        for name in ("epochs", "batch_size", "d_fused", "patch_size", "centers_per_epoch", "val_patches",
+                     "log_every", "max_steps"):
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+                raise ValueError(f"{name} (--{name.replace('_', '-')}) must be a positive integer, got {value!r}")
+
     def model_config(self):
         return MSECNetConfig(**dict(self.model_options, d_fused=self.d_fused))
 
