@@ -318,3 +318,10 @@ def test_non_positive_counts_are_refused_by_name(data_dir, tmp_path, option, val
         _config(data_dir, tmp_path / "run", **{option: value})
     assert not os.path.exists(tmp_path / "run")
 
+
+def test_cli_train_names_a_mistyped_device_plainly(data_dir, tmp_path, capsys):
+    from msecnet.cli import main
+    with pytest.raises(SystemExit):
+        main(["train", data_dir, "--out", str(tmp_path / "run"), "--device", "gpu"])
+    err = capsys.readouterr().err
+    assert "unknown device 'gpu'; use cpu, cuda or cuda:N" in err and "mkldnn" not in err

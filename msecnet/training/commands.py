@@ -5,6 +5,7 @@ import json
 import os
 
 from ..model import MSECNetConfig
+from ..utils import device_name
 from . import checkpoint as ckpt
 from .dataset import TRAIN_LIST, VAL_LIST
 from .trainer import PRECISIONS, TrainConfig, train
@@ -35,7 +36,7 @@ def add_commands(subparsers):
     p.add_argument("--d-fused", type=int, help="MSEC stream width: 256, 512 (default) or 1024")
     p.add_argument("--patch-size", type=int, help="points per patch (default 700)")
     p.add_argument("--precision", choices=PRECISIONS, help="fp32 (default), tf32 matmuls, or bf16 autocast")
-    p.add_argument("--device", help="cpu, cuda or cuda:N (default: cuda when available)")
+    p.add_argument("--device", type=device_name, help="cpu, cuda or cuda:N (default: cuda when available)")
     p.add_argument("--train-list", help=f"list of training clouds (default {TRAIN_LIST})")
     p.add_argument("--val-list", help=f"list of held-out validation clouds of the training shapes (default "
                                       f"{VAL_LIST} when present; '' for none)")
