@@ -1,5 +1,6 @@
 """Training: device-side patch data, exact resume, sharded checkpoints, the JSONL log, the CLI, and
 DDP on two gloo processes. Tiny clouds, 64-point patches and d_fused = 32 keep every run to seconds."""
+import dataclasses
 import json
 import os
 import shutil
@@ -325,3 +326,24 @@ def test_cli_train_names_a_mistyped_device_plainly(data_dir, tmp_path, capsys):
         main(["train", data_dir, "--out", str(tmp_path / "run"), "--device", "gpu"])
     err = capsys.readouterr().err
     assert "unknown device 'gpu'; use cpu, cuda or cuda:N" in err and "mkldnn" not in err
+
+
+def test_cli_export_never_replaces_the_card_nor_writes_weights_over_it(tmp_path, capsys):
+    from msecnet.cli import main
+    from msecnet.model import MSECNet, MSECNetConfig
+    config = MSECNetConfig(d_fused=32)
+    state = {"model": MSECNet.from_config(config).state_dict(), "model_config": config.to_dict(), "epoch": 1,
+             "step": 2, "history": {}, "data": {"train_clouds": [], "val_clouds": []},
+             "train_config": dataclasses.asdict(TrainConfig(data_dir="d", out="o"))}
+    ckpt.save_checkpoint(str(tmp_path / "run" / "checkpoints" / "last"), state)
+    # -o x.json used to write the weights and then the model card over them
+    assert main(["export-weights", str(tmp_path / "run"), "-o", str(tmp_path / "x.json")]) == 2
+    assert "-o names the weights file (.pt); its model card is written beside it as .json" in capsys.readouterr().err
+    assert not os.path.exists(tmp_path / "x.json")
+    notes = tmp_path / "w.json"
+    notes.write_text("my notes")      # a .json beside the weights used to be replaced without --overwrite
+    assert main(["export-weights", str(tmp_path / "run"), "-o", str(tmp_path / "w.pt")]) == 2
+    assert f"{notes} already exists; pass --overwrite or choose another -o" in capsys.readouterr().err
+    assert notes.read_text() == "my notes" and not os.path.exists(tmp_path / "w.pt")
+    assert main(["export-weights", str(tmp_path / "run"), "-o", str(tmp_path / "w.pt"), "--overwrite"]) == 0
+    assert json.loads(notes.read_text())["steps"] == 2

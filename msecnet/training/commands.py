@@ -114,8 +114,13 @@ def parse_model_options(items):
 
 
 def _export(args):
-    if os.path.exists(args.output) and not args.overwrite:
-        raise FileExistsError(f"{args.output} already exists; pass --overwrite or choose another -o")
+    card_path = os.path.splitext(args.output)[0] + ".json"  # where save_weights writes the model card
+    if card_path == args.output:
+        raise ValueError(f"-o {args.output}: -o names the weights file (.pt); its model card is written beside "
+                         "it as .json")
+    for path in (args.output, card_path):
+        if os.path.exists(path) and not args.overwrite:
+            raise FileExistsError(f"{path} already exists; pass --overwrite or choose another -o")
     card = {"description": args.description} if args.description else {}
     written = ckpt.export_weights(args.run_dir, args.output, card)
     print(json.dumps(written, indent=2))
