@@ -227,3 +227,18 @@ def test_predict_command_for_classical_methods(tmp_path):
     assert np.sqrt(np.mean(metrics.angle_errors(m, n) ** 2)) < 2
     assert main(["predict", str(tmp_path / "t.xyz"), "--method", "jet", "--device", "cpu",
                  "-o", str(tmp_path / "t_out.ply")]) == 2  # refuses to overwrite
+
+
+def test_evaluate_refuses_unusable_output_paths_before_scoring(protocol_dir, tmp_path, capsys, monkeypatch):
+    # they used to fail with "Is a directory" / "Not a directory" after the clouds were scored
+    root, _ = protocol_dir
+    scored = []
+    monkeypatch.setattr(evaluation, "evaluate_cloud", lambda *a, **k: scored.append(1))
+    (tmp_path / "r.json").mkdir()
+    (tmp_path / "out").write_text("")
+    base = ["evaluate", root, "--method", "pca", "--list", "testset_no_noise", "--no-figures"]
+    assert main(base + ["--json", str(tmp_path / "r.json")]) == 2
+    assert f"--json {tmp_path / 'r.json'} is a folder; name the results file" in capsys.readouterr().err
+    assert main(base + ["--out", str(tmp_path / "out")]) == 2
+    assert f"--out {tmp_path / 'out'} is a file; name a folder for the report" in capsys.readouterr().err
+    assert scored == []

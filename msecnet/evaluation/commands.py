@@ -50,6 +50,11 @@ def run_evaluate(args):
         raise ValueError("--resume needs --out: the folder where the interrupted run kept its scores")
     if args.json and os.path.splitext(args.json)[1].lower() != ".json":  # it replaces what it names
         raise ValueError(f"--json {args.json}: name the results file *.json (it and its _errors.npz are replaced)")
+    # checked now, not when they are written: after every cloud was scored, or after the first one
+    if args.json and os.path.isdir(args.json):
+        raise ValueError(f"--json {args.json} is a folder; name the results file, e.g. {args.json}/results.json")
+    if args.out and os.path.exists(args.out) and not os.path.isdir(args.out):
+        raise ValueError(f"--out {args.out} is a file; name a folder for the report (it is created if missing)")
     done_dir = os.path.join(args.out, "clouds") if args.out else None  # each cloud's score, as it is done
     results, per_point = evaluate(args.data_dir, args.list, args.method, k, default_device(args),
                                   done_dir=done_dir, reuse=args.resume, **model_kwargs(args))
