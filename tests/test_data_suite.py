@@ -157,6 +157,22 @@ def test_make_suite_small_is_deterministic_and_resumes(tmp_path):
     assert again["generated_now"] == 0 and again["clouds"] == m1["clouds"]
 
 
+
+def test_make_suite_for_more_shapes_keeps_the_shapes_already_there(tmp_path):
+    # a second call with --shapes used to rewrite the lists and suite.json with its own shapes only
+    kwargs = dict(n_points=2000, n_eval=100, jobs=1, show_progress=False)
+    first = suite.make_suite(str(tmp_path), shapes=["sphere_analytic"], **kwargs)
+    second = suite.make_suite(str(tmp_path), shapes=["torus_analytic"], **kwargs)
+    assert second["generated_now"] == 4
+    assert io.read_list(str(tmp_path / "list" / "testset_no_noise.txt")) == ["sphere_analytic2k", "torus_analytic2k"]
+    assert second["lists"]["testset_all"] == 8 and len(second["clouds"]) == 8
+    assert second["clouds"]["sphere_analytic2k"] == first["clouds"]["sphere_analytic2k"]
+    again = suite.make_suite(str(tmp_path), shapes=["sphere_analytic"], overwrite=True, **kwargs)
+    assert again["generated_now"] == 4 and again["clouds"] == second["clouds"]  # same seeds, same files
+    os.remove(tmp_path / "torus_analytic2k.pidx")                               # no longer all there
+    assert "torus_analytic2k" not in suite.make_suite(str(tmp_path), shapes=["sphere_analytic"], **kwargs)["clouds"]
+
+
 # sha256 of clouds of the real-size suite: any change to the recipe, the seeds or the writers shows here
 PINNED = {
     "torus_analytic100k_noise_white_1.00e-02": (

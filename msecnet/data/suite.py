@@ -379,7 +379,8 @@ def make_suite(out_dir, meshes_dir=None, cache_dir=None, n_points=N_POINTS, n_ev
     """Generate the suite into out_dir (PCPNet layout + list/ + suite.json + README.md). Clouds whose
     files all exist are kept (resume); `shapes` restricts generation to those shape names."""
     start = time.time()
-    clouds, lists = suite_plan(n_points)
+    planned, lists = suite_plan(n_points)
+    clouds = planned
     if shapes:
         unknown = set(shapes) - {_base_shape(s) for _, s, _, _ in clouds}
         if unknown:
@@ -417,12 +418,17 @@ def make_suite(out_dir, meshes_dir=None, cache_dir=None, n_points=N_POINTS, n_ev
             for _ in pool.map(_generate_one, jobs_todo):
                 bar.update(1)
     bar.close()
-    made = {c[0] for c in clouds}
+    # the suite is also what earlier calls made here: `--shapes X` on an existing suite must not drop the
+    # other shapes from the lists and suite.json
+    recorded, recorded_meshes = _recorded(out_dir, {c[0] for c in planned}, {c[0] for c in clouds})
+    made = {c[0] for c in clouds} | set(recorded)
     lists = {name: [n for n in names if n in made] for name, names in lists.items()}
     lists = {name: names for name, names in lists.items() if names}
     for list_name, names in lists.items():
         io.write_list(os.path.join(out_dir, "list", list_name + ".txt"), names, overwrite=True)
     manifest = _manifest(out_dir, clouds, lists, meshes, n_points, n_eval)
+    manifest["clouds"] = {c[0]: manifest["clouds"].get(c[0]) or recorded[c[0]] for c in planned if c[0] in made}
+    manifest["meshes"] = dict(recorded_meshes, **manifest["meshes"])
     manifest["generation_seconds"] = round(time.time() - start, 2)
     manifest["generated_now"] = len(jobs_todo)
     text = json.dumps(manifest, indent=1)
@@ -430,6 +436,21 @@ def make_suite(out_dir, meshes_dir=None, cache_dir=None, n_points=N_POINTS, n_ev
     readme = _readme(manifest)
     io.atomic_write(os.path.join(out_dir, "README.md"), lambda f: f.write(readme.encode()), overwrite=True)
     return manifest
+
+
+def _recorded(out_dir, planned, now):
+    """({cloud: entry}, {shape: mesh}) of the suite.json an earlier call wrote in out_dir, for the planned
+    clouds that this call did not make and whose files are all still there."""
+    try:
+        with open(os.path.join(out_dir, "suite.json")) as f:
+            earlier = json.load(f)
+    except (OSError, ValueError):
+        return {}, {}
+    entries = {name: entry for name, entry in earlier.get("clouds", {}).items()
+               if name in planned and name not in now
+               and all(os.path.isfile(io.pcpnet_file(out_dir, name, f)) for f in ("points", "normals", "pidx"))}
+    shapes = {entry["shape"] for entry in entries.values()}
+    return entries, {shape: mesh for shape, mesh in earlier.get("meshes", {}).items() if shape in shapes}
 
 
 def recipe(n_points=N_POINTS, n_eval=N_EVAL):
