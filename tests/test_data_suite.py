@@ -274,3 +274,20 @@ def test_sample_bunny_like_official(shared_dir, tmp_path):
     assert d_off.mean() < 1.2 * d_own.mean()
     cos = np.abs((ours.normals[i] * official.normals[:20000]).sum(1))
     assert np.median(np.degrees(np.arccos(np.clip(cos, 0, 1)))) < 1.0
+
+
+def _icosahedron_off(path):
+    v, f = suite.icosahedron_mesh()
+    path.write_text(f"OFF\n{len(v)} {len(f)} 0\n" + io.format_rows(v, "%.9f") + io.format_rows(np.c_[np.full(len(f), 3), f], "%d"))
+    return str(path)
+
+
+def test_sample_adds_variants_to_the_mesh_list(tmp_path):
+    # the list used to hold only the variants of the latest call, though the others were still there
+    off, out = _icosahedron_off(tmp_path / "ico.off"), str(tmp_path / "out")
+    args = ["data", "sample", off, "-o", out, "--points", "800"]
+    assert main(args + ["--variants", "clean"]) == 0
+    assert main(args + ["--variants", "gradient"]) == 0
+    assert main(args + ["--variants", "clean", "--overwrite"]) == 0
+    assert io.read_list(os.path.join(out, "list", "ico.txt")) == ["ico", "ico_ddist_minmax"]
+

@@ -516,5 +516,8 @@ def sample_user_mesh(mesh_path, out_dir, name=None, n_points=N_POINTS, n_eval=N_
         points, normals, pidx = make_cloud(source, suffix, n_points, n_eval, cloud_seed(cloud, salt))
         io.write_pcpnet_shape(out_dir, cloud, points, normals, pidx=pidx, overwrite=overwrite)
         names.append(cloud)
-    io.write_list(os.path.join(out_dir, "list", name + ".txt"), names, overwrite=True)
+    # the list keeps the variants that earlier calls wrote for this mesh
+    list_file = os.path.join(out_dir, "list", name + ".txt")
+    earlier = io.read_list(list_file) if os.path.isfile(list_file) else []
+    io.write_list(list_file, earlier + [n for n in names if n not in earlier], overwrite=True)
     return names
