@@ -291,3 +291,12 @@ def test_sample_adds_variants_to_the_mesh_list(tmp_path):
     assert main(args + ["--variants", "clean", "--overwrite"]) == 0
     assert io.read_list(os.path.join(out, "list", "ico.txt")) == ["ico", "ico_ddist_minmax"]
 
+
+def test_sample_refuses_existing_clouds_before_writing_any(tmp_path, capsys):
+    # it used to write the noise clouds first and then stop at the existing clean one
+    off, out = _icosahedron_off(tmp_path / "ico.off"), str(tmp_path / "out")
+    args = ["data", "sample", off, "-o", out, "--points", "800"]
+    assert main(args + ["--variants", "clean"]) == 0
+    assert main(args + ["--variants", "noise", "clean"]) == 2
+    assert f"{os.path.join(out, 'ico.xyz')} already exists; pass --overwrite" in capsys.readouterr().err
+    assert sorted(os.listdir(out)) == ["ico.normals", "ico.pidx", "ico.xyz", "list"]

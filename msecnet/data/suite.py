@@ -508,10 +508,17 @@ def sample_user_mesh(mesh_path, out_dir, name=None, n_points=N_POINTS, n_eval=N_
     name = name or os.path.splitext(os.path.basename(mesh_path))[0]
     source = mesh_source(vertices, faces)
     suffixes = list(VARIANTS) if variants is None else list(variants)
-    names = []
+    # refused before any cloud is sampled, not once the clouds before it were written
     for suffix in suffixes:
         if suffix not in VARIANTS:
             raise ValueError(f"unknown variant suffix {suffix!r}; choose from {list(VARIANTS)}")
+        for field in ("points", "normals", "pidx"):
+            path = io.pcpnet_file(out_dir, name + suffix, field)
+            if os.path.exists(path) and not overwrite:
+                raise FileExistsError(f"{path} already exists; pass --overwrite (overwrite=True) to replace "
+                                      "it, or choose another -o or --name")
+    names = []
+    for suffix in suffixes:
         cloud = name + suffix
         points, normals, pidx = make_cloud(source, suffix, n_points, n_eval, cloud_seed(cloud, salt))
         io.write_pcpnet_shape(out_dir, cloud, points, normals, pidx=pidx, overwrite=overwrite)
