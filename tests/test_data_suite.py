@@ -300,3 +300,15 @@ def test_sample_refuses_existing_clouds_before_writing_any(tmp_path, capsys):
     assert main(args + ["--variants", "noise", "clean"]) == 2
     assert f"{os.path.join(out, 'ico.xyz')} already exists; pass --overwrite" in capsys.readouterr().err
     assert sorted(os.listdir(out)) == ["ico.normals", "ico.pidx", "ico.xyz", "list"]
+
+
+@pytest.mark.parametrize("command, option, value", [("make-suite", "--points", "0"), ("make-suite", "--points", "-5"),
+                                                    ("make-suite", "--jobs", "0"), ("sample", "--points", "0")])
+def test_data_commands_refuse_non_positive_counts(tmp_path, capsys, command, option, value):
+    # --points 0 used to fail with numpy's "zero-size array to reduction operation maximum"
+    target = [_icosahedron_off(tmp_path / "ico.off"), "-o"] if command == "sample" else []
+    shapes = ["--shapes", "sphere_analytic"] if command == "make-suite" else []  # never the CGAL download
+    with pytest.raises(SystemExit):
+        main(["data", command, *target, str(tmp_path / "out"), *shapes, option, value])
+    assert f"argument {option}: expected a positive whole number, got '{value}'" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

@@ -1,6 +1,7 @@
 """`msecnet data download-pcpnet | make-suite | sample`."""
 import time
 
+from ..utils import positive_int
 from . import pcpnet, suite
 
 
@@ -62,8 +63,8 @@ def add_commands(subparsers):
     m.add_argument("--meshes", default=None,
                    help="folder with the CGAL .off meshes (default: fetched with apt-get and cached)")
     m.add_argument("--cache", default=None, help="cache folder (default $MSECNET_CACHE or ~/.cache/msecnet)")
-    m.add_argument("--points", type=int, default=suite.N_POINTS, help="points per cloud (default 100000)")
-    m.add_argument("--jobs", type=int, default=None, help="worker processes (default: all cores)")
+    m.add_argument("--points", type=positive_int, default=suite.N_POINTS, help="points per cloud (default 100000)")
+    m.add_argument("--jobs", type=positive_int, default=None, help="worker processes (default: all cores)")
     m.add_argument("--shapes", nargs="+", default=None, help="generate only these shapes")
     m.add_argument("--overwrite", action="store_true", help="regenerate clouds that already exist")
     m.set_defaults(func=run_make_suite)
@@ -76,7 +77,7 @@ def add_commands(subparsers):
     s.add_argument("mesh")
     s.add_argument("-o", "--out", default=".", help="output folder (PCPNet layout)")
     s.add_argument("--name", default=None, help="cloud name (default: the mesh file's name)")
-    s.add_argument("--points", type=int, default=suite.N_POINTS, help="points per cloud (default 100000)")
+    s.add_argument("--points", type=positive_int, default=suite.N_POINTS, help="points per cloud (default 100000)")
     s.add_argument("--variants", nargs="+", default=None,
                    help="clean, noise, gradient, striped (default: all six clouds)")
     s.add_argument("--normalize", action="store_true", help="centre and scale to a longest bbox side of 2")
