@@ -312,3 +312,9 @@ def test_data_commands_refuse_non_positive_counts(tmp_path, capsys, command, opt
         main(["data", command, *target, str(tmp_path / "out"), *shapes, option, value])
     assert f"argument {option}: expected a positive whole number, got '{value}'" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_make_suite_names_the_shapes_it_knows(tmp_path):
+    with pytest.raises(ValueError, match=r"unknown suite shapes \['bunny'\]; choose from .*'bunny00'.*'torus_analytic'"):
+        suite.make_suite(str(tmp_path), shapes=["bunny", "torus_analytic"], show_progress=False)
+    assert not os.listdir(tmp_path)

@@ -382,9 +382,10 @@ def make_suite(out_dir, meshes_dir=None, cache_dir=None, n_points=N_POINTS, n_ev
     planned, lists = suite_plan(n_points)
     clouds = planned
     if shapes:
-        unknown = set(shapes) - {_base_shape(s) for _, s, _, _ in clouds}
+        known = {_base_shape(s) for _, s, _, _ in clouds}
+        unknown = set(shapes) - known
         if unknown:
-            raise ValueError(f"unknown suite shapes {sorted(unknown)}")
+            raise ValueError(f"unknown suite shapes {sorted(unknown)}; choose from {sorted(known)}")
         clouds = [c for c in clouds if _base_shape(c[1]) in shapes]
     needed = sorted({_base_shape(s) for _, s, _, _ in clouds if _base_shape(s) not in ANALYTIC_SHAPES})
     if needed and meshes_dir is None:
