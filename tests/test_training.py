@@ -347,3 +347,11 @@ def test_cli_export_never_replaces_the_card_nor_writes_weights_over_it(tmp_path,
     assert notes.read_text() == "my notes" and not os.path.exists(tmp_path / "w.pt")
     assert main(["export-weights", str(tmp_path / "run"), "-o", str(tmp_path / "w.pt"), "--overwrite"]) == 0
     assert json.loads(notes.read_text())["steps"] == 2
+
+
+def test_an_out_that_is_a_file_is_refused_before_the_data_loads(data_dir, tmp_path, monkeypatch):
+    # it used to load the data and build the model, then fail with "[Errno 17] File exists"
+    (tmp_path / "run").write_text("")
+    monkeypatch.setattr(PackedClouds, "from_list", lambda *a, **k: pytest.fail("the data was loaded"))
+    with pytest.raises(NotADirectoryError, match="is a file; --out names the run folder"):
+        Trainer(_config(data_dir, tmp_path / "run"))

@@ -136,6 +136,8 @@ class Trainer:
         self.log_path = os.path.join(cfg.out, "log.jsonl")
         self.ckpt_dir = os.path.join(cfg.out, "checkpoints")
         last = os.path.join(self.ckpt_dir, "last")
+        if os.path.exists(cfg.out) and not os.path.isdir(cfg.out):  # else found only once the data has loaded
+            raise NotADirectoryError(f"{cfg.out} is a file; --out names the run folder (created if missing)")
         if ckpt.checkpoint_exists(last) and not resume:
             raise FileExistsError(f"{cfg.out} already holds a training run; pass --resume to continue it or "
                                   "choose a new --out")
