@@ -242,3 +242,13 @@ def test_evaluate_refuses_unusable_output_paths_before_scoring(protocol_dir, tmp
     assert main(base + ["--out", str(tmp_path / "out")]) == 2
     assert f"--out {tmp_path / 'out'} is a file; name a folder for the report" in capsys.readouterr().err
     assert scored == []
+
+
+def test_a_list_of_missing_clouds_is_reported_as_missing(protocol_dir, tmp_path, capsys):
+    # it used to say that none of the listed clouds "has ground-truth normals"
+    root, _ = protocol_dir
+    (tmp_path / "typo.txt").write_text("sphere_analytc\n")
+    assert main(["evaluate", root, "--method", "pca", "--list", str(tmp_path / "typo.txt")]) == 2
+    err = capsys.readouterr().err
+    assert "none of the listed clouds could be scored (sphere_analytc: missing: " in err
+    assert "sphere_analytc.xyz: no such file" in err

@@ -58,8 +58,11 @@ def run_evaluate(args):
     done_dir = os.path.join(args.out, "clouds") if args.out else None  # each cloud's score, as it is done
     results, per_point = evaluate(args.data_dir, args.list, args.method, k, default_device(args),
                                   done_dir=done_dir, reuse=args.resume, **model_kwargs(args))
-    if not results["shapes"]:
-        raise RuntimeError(f"none of the listed clouds in {args.data_dir} has ground-truth normals to score")
+    if not results["shapes"]:  # say why: a list of misspelt or absent clouds is not one without ground truth
+        skipped = {c: why for e in results["lists"].values() for c, why in e["skipped"].items()}
+        reasons = "; ".join(f"{c}: {why}" for c, why in list(skipped.items())[:3])
+        reasons += "; ..." if len(skipped) > 3 else ""
+        raise RuntimeError(f"none of the listed clouds could be scored ({reasons})")
     print(report.table_markdown([results], seconds=True))
     print(report.pgp_markdown(results))
     skipped = sum(len(e["skipped"]) for e in results["lists"].values())
