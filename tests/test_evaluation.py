@@ -252,3 +252,12 @@ def test_a_list_of_missing_clouds_is_reported_as_missing(protocol_dir, tmp_path,
     err = capsys.readouterr().err
     assert "none of the listed clouds could be scored (sphere_analytc: missing: " in err
     assert "sphere_analytc.xyz: no such file" in err
+
+
+def test_classical_methods_on_a_missing_gpu_say_so(protocol_dir, monkeypatch, capsys):
+    # evaluate/predict --method pca --device cuda used to end in torch's AssertionError traceback
+    import torch
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    root, _ = protocol_dir
+    assert main(["evaluate", root, "--method", "pca", "--device", "cuda", "--list", "testset_no_noise"]) == 2
+    assert "this torch has no usable CUDA device; use --device cpu" in capsys.readouterr().err

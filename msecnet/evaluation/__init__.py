@@ -34,6 +34,9 @@ def predict_normals(points, method, k=None, device=None, query_idx=None, **model
         if model_kwargs:
             raise ValueError(f"{method} takes no model options (got {', '.join(model_kwargs)})")
         from ..baselines import estimate_normals_classical
+        if device is not None:  # the checks estimate_normals makes: a missing GPU is said plainly
+            from ..inference.estimate import _resolve_device
+            device = _resolve_device(device, None, None)
         if points.dtype != np.float32:  # centred in float64 first: float32 would round a georeferenced scan
             points = (points - (points.min(0) / 2 + points.max(0) / 2)).astype(np.float32)
         normals = estimate_normals_classical(points, method, k, query_idx=query_idx, device=device)
