@@ -355,3 +355,19 @@ def test_an_out_that_is_a_file_is_refused_before_the_data_loads(data_dir, tmp_pa
     monkeypatch.setattr(PackedClouds, "from_list", lambda *a, **k: pytest.fail("the data was loaded"))
     with pytest.raises(NotADirectoryError, match="is a file; --out names the run folder"):
         Trainer(_config(data_dir, tmp_path / "run"))
+
+
+def test_resume_refuses_other_clouds_with_the_same_number_of_points(data_dir, tmp_path):
+    # PCPNet-layout clouds all have the same size, so only the names tell the data apart: a resume on
+    # another folder used to continue silently on other clouds
+    train(_config(data_dir, tmp_path / "run", max_steps=1, val_list=""))
+    other = tmp_path / "other"
+    other.mkdir()
+    for src, dst in (("sphere_a", "sphere_x"), ("plane_a", "plane_a"), ("cylinder_a", "cylinder_a")):
+        for ext in (".xyz", ".normals"):
+            shutil.copy(os.path.join(data_dir, src + ext), other / (dst + ext))
+    io.write_list(str(other / "list" / "trainingset_whitenoise.txt"), ["sphere_x", "plane_a", "cylinder_a"])
+    with pytest.raises(ValueError, match=r"the checkpoint's training clouds differ from those this run's list names "
+                                         r"\(only in the checkpoint: \['sphere_a'\]; only here: \['sphere_x'\]\); "
+                                         r"resume with the run's data"):
+        Trainer(_config(str(other), tmp_path / "run", max_steps=2, val_list=""), resume=True)

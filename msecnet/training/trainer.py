@@ -264,6 +264,14 @@ class Trainer:
         }
 
     def _load_state(self, state):
+        # the sampler checks only the number of points, and PCPNet-layout clouds all have 100 000
+        for key, which in (("train_clouds", "training"), ("val_clouds", "validation")):
+            saved, mine = state["data"][key], self.data_names[key]
+            if saved != mine:
+                gone, new = sorted(set(saved) - set(mine))[:3], sorted(set(mine) - set(saved))[:3]
+                raise ValueError(f"the checkpoint's {which} clouds differ from those this run's list names ("
+                                 + (f"only in the checkpoint: {gone}; only here: {new}" if gone or new
+                                    else "the same clouds in another order") + "); resume with the run's data")
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
