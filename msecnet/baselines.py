@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from . import ops
+from .ops import _checks
 
 METHODS = ("pca", "jet")
 DEFAULT_K = {"pca": 16, "jet": 16}
@@ -36,11 +37,12 @@ def _as_points(points, device):
 
 def neighbourhoods(points, k, query_idx=None):
     """kNN rows (m, k) of `points` for the query rows (all points by default). float64 clouds on
-    CUDA are searched in float32 (the widest type of the CUDA kNN), about their centre so the
-    coordinates keep their precision; the fits still run in the caller's dtype."""
+    CUDA are searched in float32 (the widest type of the CUDA kNN; `estimate_normals_classical`
+    centres them first so the coordinates keep their precision); the fits still run in the
+    caller's dtype."""
     n = points.shape[0]
     if points.is_cuda and points.dtype == torch.float64:
-        points = (points - (points.amin(0) + points.amax(0)) / 2).float()
+        points = points.float()
     offsets = torch.tensor([n], dtype=torch.int32, device=points.device)
     query = points if query_idx is None else points[query_idx]
     # The native kernels take every query at once; the pure-PyTorch reference materialises
@@ -100,6 +102,11 @@ def estimate_normals_classical(points, method="pca", k=None, query_idx=None, dev
     n = points.shape[0]
     if n < k:
         raise ValueError(f"the cloud has {n} points but k = {k} neighbours were asked for; use a smaller --k")
+    _checks.check_points("points", points)  # before a NaN spreads through the centre to every row
+    # Normals do not depend on position: centred in float64, so a georeferenced scan keeps its
+    # precision in the kNN and in float32 fits
+    wide = points.to(torch.float64)
+    points = (wide - (wide.amin(0) / 2 + wide.amax(0) / 2)).to(points.dtype)
     if query_idx is not None:
         query_idx = torch.as_tensor(query_idx, dtype=torch.int64, device=points.device)
     idx = neighbourhoods(points, k, query_idx)

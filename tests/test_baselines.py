@@ -77,6 +77,8 @@ def test_bad_input_errors():
     p = np.random.default_rng(0).normal(size=(10, 3))
     with pytest.raises(ValueError, match="only 10 points|has 10 points"):
         estimate_normals_classical(p, "pca", 16)
+    with pytest.raises(ValueError, match="has 0 points"):
+        estimate_normals_classical(p[:0], "pca", 16)
     with pytest.raises(ValueError, match="jet needs an integer k >= 6"):
         estimate_normals_classical(p, "jet", 4)
     with pytest.raises(ValueError, match="unknown classical method"):
@@ -85,7 +87,7 @@ def test_bad_input_errors():
         estimate_normals_classical(p[:, :2], "pca", 3)
     bad = p.copy()
     bad[3, 1] = np.nan
-    with pytest.raises(ValueError, match="NaN"):
+    with pytest.raises(ValueError, match=r"points contains NaN or Inf coordinates \(first bad rows: \[3\]\)"):
         estimate_normals_classical(bad, "pca", 4)
 
 
@@ -118,3 +120,17 @@ def test_pca_matches_open3d_on_official_armadillo(shared_dir, built_backend):
     assert _angles(ours, theirs).max() < 0.01
     rmse = lambda n: np.sqrt(np.mean(_angles(n, shape.normals[query]) ** 2))  # noqa: E731
     assert abs(rmse(ours) - rmse(theirs)) < 0.01
+
+
+@pytest.mark.parametrize("method", ["pca", "jet"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_georeferenced_float64_cloud_gives_the_normals_of_the_unshifted_one(method, dtype):
+    """A radius-2 sphere at UTM-like coordinates in float64, called directly (not through
+    predict_normals): centred in float64 inside, so fits in float32 do not see the offset either."""
+    rng = np.random.default_rng(6)
+    p = rng.normal(size=(3000, 3))
+    p *= 2 / np.linalg.norm(p, axis=1, keepdims=True)
+    near = estimate_normals_classical(p, method, 16, dtype=dtype).numpy()
+    far = estimate_normals_classical(p + [512345.0, 4123456.0, 250.0], method, 16, dtype=dtype).numpy()
+    assert np.linalg.norm(np.cross(far, near), axis=1).max() < 1e-6  # sines: exact at tiny angles
+    assert _angles(far, p).max() < 5  # radial, the sphere's normals

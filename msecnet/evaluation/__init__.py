@@ -33,9 +33,7 @@ def predict_normals(points, method, k=None, device=None, query_idx=None, **model
     if method in ("pca", "jet"):
         if model_kwargs:
             raise ValueError(f"{method} takes no model options (got {', '.join(model_kwargs)})")
-        from ..baselines import estimate_normals_classical
-        if points.dtype != np.float32:  # centred in float64 first: float32 would round a georeferenced scan
-            points = (points - (points.min(0) / 2 + points.max(0) / 2)).astype(np.float32)
+        from ..baselines import estimate_normals_classical  # which centres float64 points itself
         normals = estimate_normals_classical(points, method, k, query_idx=query_idx, device=device)
         return normals.float().cpu().numpy()
     if method == "msecnet":
