@@ -541,3 +541,13 @@ def test_import_turns_on_huge_pages_for_cpu_tensors_unless_told(preset, expected
     out = subprocess.run([sys.executable, "-c", "import msecnet, os; print(os.environ['THP_MEM_ALLOC_ENABLE'])"],
                          env=env, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == expected
+
+
+def test_the_meta_device_is_refused_before_the_model_moves(model, cloud):
+    """'meta' tensors hold no values: refused with a message, and the caller's model is not moved
+    there (Module.to works in place, which would have wiped its weights)."""
+    with pytest.raises(ValueError, match="device 'meta' holds no values; use cpu or cuda"):
+        estimate_normals(cloud, model=model, device="meta", patch_size=PATCH)
+    assert all(p.device.type == "cpu" for p in model.parameters())
+    with pytest.raises(ValueError, match="points are on the 'meta' device, which holds no values"):
+        estimate_normals(torch.from_numpy(cloud).to("meta"), model=model, device="cpu", patch_size=PATCH)

@@ -245,6 +245,8 @@ def _as_tensor(points):
     if isinstance(points, torch.Tensor):
         if points.is_complex() or points.dtype == torch.bool:
             raise TypeError(f"points must hold real coordinates, got dtype {points.dtype}")
+        if points.is_meta:
+            raise ValueError("points are on the 'meta' device, which holds no values; give a cpu or cuda tensor")
         out_dtype = points.dtype if points.is_floating_point() else torch.float32
         device = points.device
         return points.detach(), lambda n: _unit(n.to(device=device, dtype=out_dtype))
@@ -295,6 +297,8 @@ def _resolve_device(device, model, points):
         device = points.device
     else:
         device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.type == "meta":  # checked before the model moves: Module.to would drop its weights in place
+        raise ValueError("device 'meta' holds no values; use cpu or cuda")
     if device.type == "cuda" and not torch.cuda.is_available():
         raise RuntimeError("device 'cuda' was asked for but this torch has no usable CUDA device; use --device cpu")
     if device.type == "cuda" and device.index is None:  # "cuda" = the current device, as tensors name it
