@@ -551,3 +551,25 @@ def test_the_meta_device_is_refused_before_the_model_moves(model, cloud):
     assert all(p.device.type == "cpu" for p in model.parameters())
     with pytest.raises(ValueError, match="points are on the 'meta' device, which holds no values"):
         estimate_normals(torch.from_numpy(cloud).to("meta"), model=model, device="cpu", patch_size=PATCH)
+
+
+def test_odd_keyword_values_get_clear_errors(model, cloud):
+    run = dict(model=model, device="cpu", patch_size=PATCH)
+    with pytest.raises(ValueError, match="seed must be an integer .*, got None"):
+        estimate_normals(cloud, **{**run, "seed": None})
+    with pytest.raises(ValueError, match="seed must be an integer .*, got 1.5"):
+        estimate_normals(cloud, **{**run, "seed": 1.5})
+    with pytest.raises(ValueError, match=r"seed must be an integer .*, got 1180591620717411303424"):
+        estimate_normals(cloud, **{**run, "seed": 2 ** 70})
+    with pytest.raises(ValueError, match="patch_size must be a positive integer, got 0"):
+        estimate_normals(cloud, **{**run, "patch_size": 0})
+    with pytest.raises(ValueError, match="batch_size must be a positive integer, got True"):
+        estimate_normals(cloud, **run, batch_size=True)
+    with pytest.raises(ValueError, match=r"cover_candidates must be a pair \(first, max\) of positive integers, got 5"):
+        estimate_normals(cloud, **run, cover_candidates=5)
+    with pytest.raises(TypeError, match=r"model must be an MSECNet .*load_pretrained\(name\).*, got str"):
+        estimate_normals(cloud, **{**run, "model": "msecnet-d512-suite"})
+    # numpy integers are integers (as for ops.knn's k)
+    normals = estimate_normals(cloud, **{**run, "patch_size": np.int64(PATCH)}, batch_size=np.int64(16),
+                               seed=np.int64(0))
+    np.testing.assert_array_equal(normals, estimate_normals(cloud, **run, batch_size=16, seed=0))

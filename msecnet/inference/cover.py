@@ -21,6 +21,8 @@ until the next one would not beat b. It stops early where the reference stops, a
 after which every point is covered. One host sync per pass (how many picks, and where the cover is
 complete); 3 passes for 100 000 points with the default candidate counts.
 """
+import numbers
+
 import torch
 
 from ..ops import _backend
@@ -39,6 +41,8 @@ def inner_size(patch_size):
 
 def initial_potential(num_points, seed, device):
     """The seeded tie-breaker, drawn on the CPU so a seed gives the same potentials on every device."""
+    if not _is_integer(seed) or not -2 ** 63 <= seed < 2 ** 64:  # what torch.Generator takes
+        raise ValueError(f"seed must be an integer (it seeds the patch cover's tie-breaker), got {seed!r}")
     gen = torch.Generator().manual_seed(int(seed))
     u = torch.rand(num_points, generator=gen, dtype=torch.float64)
     return (u * (TIE_BREAK_RANGE * POTENTIAL_ONE)).round().long().to(device)
@@ -52,9 +56,14 @@ def potential_increments(dist2, inner):
     return (w * POTENTIAL_ONE).round().long()
 
 
+def _is_integer(value):
+    # numpy integers are fine; True is an int to Python but surely a mistake here
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
 def _check_positive(**values):
     for name, value in values.items():
-        if not isinstance(value, int) or value < 1:
+        if not _is_integer(value) or value < 1:
             raise ValueError(f"{name} must be a positive integer, got {value!r}")
 
 

@@ -19,7 +19,7 @@ from ..ops import _backend
 from ..patches import PATCH_SIZE, Patches, patches_from_neighbourhoods
 from ..utils import progress as progress_bar
 from . import graphs
-from .cover import cover_passes
+from .cover import _check_positive, cover_passes
 from .merge import MERGES, NormalMerger
 
 PRECISIONS = {"fp32": None, "tf32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
@@ -68,15 +68,19 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
     timings: optional dict that receives seconds per stage ("cover", "patches", "forward",
         "merge"), with device synchronisation between stages (for benchmarks; slightly slower).
     """
+    if model is not None and not isinstance(model, torch.nn.Module):
+        raise TypeError(f"model must be an MSECNet (msecnet.load_pretrained(name) loads shipped weights by name), "
+                        f"got {type(model).__name__}")
+    _check_positive(patch_size=patch_size)
     tensor, restore = _as_tensor(points)
     _check_points(tensor, patch_size)
     if precision not in PRECISIONS:
         raise ValueError(f"unknown precision {precision!r}; choose one of {sorted(PRECISIONS)}")
     if merge not in MERGES:
         raise ValueError(f"unknown merge {merge!r}; choose one of {sorted(MERGES)}")
-    if batch_size is not None and (not isinstance(batch_size, int) or batch_size < 1):
-        raise ValueError(f"batch_size must be a positive integer or None, got {batch_size!r}")
-    if cover_candidates is not None and len(tuple(cover_candidates)) != 2:
+    if batch_size is not None:
+        _check_positive(batch_size=batch_size)
+    if cover_candidates is not None and np.shape(cover_candidates) != (2,):
         raise ValueError(f"cover_candidates must be a pair (first, max) of positive integers, got {cover_candidates!r}")
     device = _resolve_device(device, model, tensor)
     batch_size = batch_size or default_batch_size(device)
