@@ -87,6 +87,37 @@ def test_torch_in_torch_out_and_lengths_kept(seed):
     np.testing.assert_allclose(result.numpy(), expected, rtol=1e-6, atol=1e-6)
 
 
+
+
+@pytest.fixture(scope="module")
+def flat_ellipsoid():
+    """(points, randomly flipped normals, their orientation) of an ellipsoid 0.24 thick and 4 wide,
+    whose thin rim the graph's edge weights must see."""
+    rng = np.random.default_rng(3)
+    axes = np.array([2.0, 2.0, 0.12])
+    outward, _ = sphere(3000, rng)
+    points = outward * axes
+    outward = outward / axes
+    outward /= np.linalg.norm(outward, axis=1, keepdims=True)
+    flipped = random_flips(outward, rng)
+    with use_backend("reference"):
+        oriented = orient_normals(points, flipped)
+    np.testing.assert_allclose(oriented, outward)
+    return points, flipped, oriented
+
+
+@pytest.mark.parametrize("scale, shift, dtype", [(1.0, (512345.0, 4123456.0, 250.0), np.float64),
+                                                 (1e20, (0.0, 0.0, 0.0), np.float32),
+                                                 (1e-30, (0.0, 0.0, 0.0), np.float32)])
+def test_orientation_does_not_depend_on_the_clouds_position_or_scale(flat_ellipsoid, scale, shift, dtype):
+    """float32 edges of a georeferenced scan (UTM) are rounded to 0.5, and the squared lengths of
+    clouds 1e20 or 1e-30 wide overflow or underflow; centred and scaled by a power of two first,
+    such clouds orient as the one at the origin."""
+    points, flipped, near = flat_ellipsoid
+    moved = torch.from_numpy((points * scale + shift).astype(dtype))
+    far = orient_normals(moved, torch.from_numpy(flipped)).numpy()
+    assert np.mean(np.einsum("ij,ij->i", far, near) > 0) > 0.999
+
 @pytest.mark.parametrize("name", ["armadillo100k", "bunny100k"])
 def test_official_normals_with_random_flips(shared_dir, name, seed):
     shape = read_pcpnet_shape(os.path.join(shared_dir, "data", "pcpnet"), name, use_cache=False, fields=("normals",))

@@ -13,6 +13,7 @@ import torch
 from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
 
+from msecnet.inference.estimate import normalised
 from msecnet.ops import knn
 
 # Keeps every graph edge strictly positive: scipy's sparse graphs treat an explicit zero as "no edge".
@@ -44,9 +45,13 @@ def orient_normals(points, normals, k=10, viewpoint=None, neighbors=None):
     if viewpoint is not None:
         signs = _signs_towards(pts, unit, viewpoint)
     else:
+        # The kNN and the edge weights run in float32: on the cloud centred and scaled by a power of
+        # two as for the estimate, so a georeferenced scan keeps its precision and units near 1e20
+        # or 1e-30 do not overflow or underflow (neither changes the graph)
+        xyz = normalised(pts, points.device if isinstance(points, torch.Tensor) else "cpu")
         if neighbors is None:
-            neighbors = _knn_rows(points, k)
-        signs = propagation_signs(pts, unit, _as_index(neighbors, len(pts)))
+            neighbors = _knn_rows(xyz, k)
+        signs = propagation_signs(xyz.cpu().numpy(), unit, _as_index(neighbors, len(pts)))
     return _flip(normals, signs)
 
 
@@ -145,12 +150,9 @@ def _signs_towards(points, unit_normals, viewpoint):
     return np.where(facing < 0, -1, 1).astype(np.int8)
 
 
-def _knn_rows(points, k):
+def _knn_rows(query, k):
     if not isinstance(k, (int, np.integer)) or k < 1:
         raise ValueError(f"k must be a positive integer, got {k!r}")
-    query = points if isinstance(points, torch.Tensor) else torch.from_numpy(np.asarray(points))
-    if query.dtype not in (torch.float32, torch.float64):
-        query = query.float()
     offsets = torch.tensor([query.shape[0]], dtype=torch.int32, device=query.device)
     idx, _ = knn(query, offsets, query, offsets, min(int(k) + 1, query.shape[0]))  # +1: the point itself
     return idx.cpu().numpy()
