@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from . import ops
+from .inference.estimate import normalised
 from .ops import _checks
 
 METHODS = ("pca", "jet")
@@ -103,10 +104,10 @@ def estimate_normals_classical(points, method="pca", k=None, query_idx=None, dev
     if n < k:
         raise ValueError(f"the cloud has {n} points but k = {k} neighbours were asked for; use a smaller --k")
     _checks.check_points("points", points)  # before a NaN spreads through the centre to every row
-    # Normals do not depend on position: centred in float64, so a georeferenced scan keeps its
-    # precision in the kNN and in float32 fits
-    wide = points.to(torch.float64)
-    points = (wide - (wide.amin(0) / 2 + wide.amax(0) / 2)).to(points.dtype)
+    # Normals depend on neither position nor scale: centred in float64 and scaled by a power of two
+    # (as for MSECNet), so a georeferenced scan keeps its precision in the kNN and in float32 fits,
+    # and the squared distances of float32 clouds near 1e20 or 1e-30 wide do not overflow or underflow
+    points = normalised(points, points.device, points.dtype)
     if query_idx is not None:
         query_idx = torch.as_tensor(query_idx, dtype=torch.int64, device=points.device)
     idx = neighbourhoods(points, k, query_idx)

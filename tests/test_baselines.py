@@ -134,3 +134,17 @@ def test_georeferenced_float64_cloud_gives_the_normals_of_the_unshifted_one(meth
     far = estimate_normals_classical(p + [512345.0, 4123456.0, 250.0], method, 16, dtype=dtype).numpy()
     assert np.linalg.norm(np.cross(far, near), axis=1).max() < 1e-6  # sines: exact at tiny angles
     assert _angles(far, p).max() < 5  # radial, the sphere's normals
+
+
+@pytest.mark.parametrize("method", ["pca", "jet"])
+@pytest.mark.parametrize("scale", [1e20, 1e-30])
+def test_float32_clouds_of_any_unit_give_the_same_normals(method, scale):
+    """Squared distances of a float32 cloud 1e20 wide overflow and those of one 1e-30 wide underflow,
+    so every neighbour would tie; scaled by a power of two inside, they give the normals of the cloud
+    at unit size (README: any finite coordinates work)."""
+    rng = np.random.default_rng(6)
+    p = rng.normal(size=(3000, 3))
+    p *= 2 / np.linalg.norm(p, axis=1, keepdims=True)
+    unit = estimate_normals_classical(p.astype(np.float32), method, 16).numpy()
+    scaled = estimate_normals_classical((p * scale).astype(np.float32), method, 16).numpy()
+    assert np.linalg.norm(np.cross(scaled, unit), axis=1).max() < 1e-4

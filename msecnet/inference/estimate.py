@@ -206,8 +206,8 @@ class _SideStream:
         return patches
 
 
-def normalised(points, device):
-    """float32 points on `device`, their bounding box centred on the origin and scaled by a power of
+def normalised(points, device, dtype=torch.float32):
+    """`dtype` points on `device`, their bounding box centred on the origin and scaled by a power of
     two to a half-side in [0.5, 1). Normals do not depend on position or scale (patches are centred
     and scaled into the unit ball), but float32 does: the shift in float64 keeps far-from-origin
     scans (UTM coordinates) precise, and the scale keeps squared distances from overflowing (extents
@@ -218,7 +218,7 @@ def normalised(points, device):
     half_side = (high / 2 - low / 2).max()  # halves first: no overflow near the float64 limit
     # frexp(0) = (0, 0): coincident points stay as they are; -1000 keeps 2**-exponent a float64
     exponent = max(int(torch.frexp(half_side).exponent), -1000)
-    return ((xyz - (low / 2 + high / 2)) * 2.0 ** -exponent).float()
+    return ((xyz - (low / 2 + high / 2)) * 2.0 ** -exponent).to(dtype)
 
 
 def distinct_points(xyz):
