@@ -9,6 +9,8 @@ baseline scripts (CGAL jet/PCA) add 128 / 256 / 512 / 1024, and the PCA/Jet rows
 papers (MSECNet's Table 1 included) come from those runs; Open3D's examples use 30. Our benchmark
 table runs k = 16, 32, 64, 128, 256 (`benchmarks/bench_baselines.py`).
 """
+import numbers
+
 import numpy as np
 import torch
 
@@ -97,7 +99,7 @@ def estimate_normals_classical(points, method="pca", k=None, query_idx=None, dev
         raise ValueError(f"unknown classical method {method!r}; choose one of {', '.join(METHODS)}")
     k = DEFAULT_K[method] if k is None else k
     minimum = JET_TERMS if method == "jet" else 3
-    if not isinstance(k, int) or k < minimum:
+    if not isinstance(k, numbers.Integral) or isinstance(k, bool) or k < minimum:  # numpy integers are fine
         raise ValueError(f"{method} needs an integer k >= {minimum} neighbours, got {k!r}")
     points = _as_points(points, device)
     n = points.shape[0]
@@ -109,7 +111,12 @@ def estimate_normals_classical(points, method="pca", k=None, query_idx=None, dev
     # and the squared distances of float32 clouds near 1e20 or 1e-30 wide do not overflow or underflow
     points = normalised(points, points.device, points.dtype)
     if query_idx is not None:
-        query_idx = torch.as_tensor(query_idx, dtype=torch.int64, device=points.device)
+        query_idx = torch.as_tensor(query_idx, device=points.device)
+        if query_idx.is_floating_point() or query_idx.is_complex() or query_idx.dtype == torch.bool:
+            # a cast would truncate 1.5 to row 1 and read a mask's True/False as rows 1 and 0
+            raise ValueError(f"query_idx must be integer row indices, got {str(query_idx.dtype).replace('torch.', '')}"
+                             " (for a boolean mask pass np.flatnonzero(mask))")
+        query_idx = query_idx.long()
     idx = neighbourhoods(points, k, query_idx)
     centres = points if query_idx is None else points[query_idx]
     estimator = _ESTIMATORS[method]

@@ -85,6 +85,10 @@ def test_bad_input_errors():
         estimate_normals_classical(p, "mls", 8)
     with pytest.raises(ValueError, match=r"shape \(n, 3\)"):
         estimate_normals_classical(p[:, :2], "pca", 3)
+    with pytest.raises(ValueError, match="query_idx must be integer row indices, got bool"):
+        estimate_normals_classical(p, "pca", 4, query_idx=np.ones(10, bool))  # a mask would read as rows 0 and 1
+    with pytest.raises(ValueError, match="query_idx must be integer row indices, got float"):
+        estimate_normals_classical(p, "pca", 4, query_idx=[1.5])
     bad = p.copy()
     bad[3, 1] = np.nan
     with pytest.raises(ValueError, match=r"points contains NaN or Inf coordinates \(first bad rows: \[3\]\)"):
@@ -95,6 +99,12 @@ def test_duplicate_points_give_finite_normals():
     p = np.repeat(np.random.default_rng(0).normal(size=(50, 3)), 20, axis=0)
     for method in ("pca", "jet"):
         assert torch.isfinite(estimate_normals_classical(p, method, 16)).all()
+
+
+def test_numpy_integers_are_integers():
+    p, _ = _paraboloid(500, seed=1)
+    np.testing.assert_array_equal(estimate_normals_classical(p, "jet", np.int64(12), query_idx=np.int32([4, 2])),
+                                  estimate_normals_classical(p, "jet", 12, query_idx=[4, 2]))
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
