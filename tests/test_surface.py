@@ -180,6 +180,19 @@ def _hull_mesh(n=600):
     return points, ConvexHull(points).simplices.astype(np.int64)
 
 
+
+def test_meshes_keep_georeferenced_vertices(tmp_path):
+    """A mesh of a UTM scan keeps its vertices (double properties, as write_point_cloud does);
+    float32 would move them by up to 0.25 m. Meshes that float32 holds stay float."""
+    vertices, faces = _hull_mesh()
+    utm = vertices * 2 + [512345.0, 4123456.0, 250.0]
+    write_mesh(tmp_path / "utm.ply", utm, faces)
+    back_vertices, back_faces = read_mesh(tmp_path / "utm.ply")
+    np.testing.assert_array_equal(back_vertices, utm)
+    np.testing.assert_array_equal(back_faces, faces)
+    write_mesh(tmp_path / "small.ply", vertices.astype(np.float32), faces)
+    assert b"property float x" in open(tmp_path / "small.ply", "rb").read(200)
+
 def test_vertex_clustering_bounds_the_face_count():
     vertices, faces = _hull_mesh(3000)
     small_vertices, small_faces = cluster_vertices(vertices, faces, max_faces=1000)

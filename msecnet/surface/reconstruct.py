@@ -7,7 +7,7 @@ import os
 
 import numpy as np
 
-from msecnet.io import CloudFormatError, _ply_vertex_arrays, atomic_write, read_ply
+from msecnet.io import CloudFormatError, _ply_vertex_arrays, atomic_write, coordinate_dtype, read_ply
 
 from .orient import _as_numpy
 
@@ -52,16 +52,19 @@ def poisson_reconstruct(points, normals, depth=9, trim_quantile=0.0, scale=1.1, 
 
 
 def write_mesh(path, vertices, faces, overwrite=False):
-    """Write a triangle mesh as binary PLY (float32 vertices, int32 triangles), atomically and
-    refusing to replace an existing file unless `overwrite=True`, like msecnet.io's writers."""
-    vertices = np.ascontiguousarray(vertices, dtype="<f4")
+    """Write a triangle mesh as binary PLY (float32 vertices, or float64 where float32 would round
+    them, as for clouds; int32 triangles), atomically and refusing to replace an existing file
+    unless `overwrite=True`, like msecnet.io's writers."""
+    vertices = coordinate_dtype(vertices)
+    kind = "double" if vertices.dtype == np.float64 else "float"
+    vertices = np.ascontiguousarray(vertices, dtype=vertices.dtype.newbyteorder("<"))
     faces = np.asarray(faces)
     if os.path.splitext(os.fspath(path))[1].lower() != ".ply":
         raise ValueError(f"{path}: meshes are written as PLY; name the output *.ply")
     records = np.empty(len(faces), dtype=[("n", "u1"), ("v", "<i4", (3,))])
     records["n"], records["v"] = 3, faces
     header = (f"ply\nformat binary_little_endian 1.0\ncomment written by msecnet\n"
-              f"element vertex {len(vertices)}\nproperty float x\nproperty float y\nproperty float z\n"
+              f"element vertex {len(vertices)}\nproperty {kind} x\nproperty {kind} y\nproperty {kind} z\n"
               f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n")
 
     def write(f):
