@@ -219,6 +219,16 @@ def test_render_writes_pictures(tmp_path):
         assert _is_png(tmp_path / name), name
 
 
+
+@pytest.mark.parametrize("vmax", [0.0, -5.0, float("nan"), float("inf")])
+def test_render_error_needs_a_positive_finite_scale(tmp_path, vmax):
+    from msecnet.surface import render
+
+    points, normals = sphere(50, np.random.default_rng(3))
+    with pytest.raises(ValueError, match=r"vmax \(--max-error\) must be a positive, finite number of degrees"):
+        render.render_error(tmp_path / "error.png", points, normals, normals, vmax=vmax)
+    assert not os.path.exists(tmp_path / "error.png")
+
 def test_cli_orient_then_render(tmp_path, capsys):
     rng = np.random.default_rng(5)
     points, outward = sphere(1000, rng)

@@ -39,6 +39,8 @@ def render_error(path, points, normals, reference, oriented=False, title=None, u
                  vmax=60.0, max_points=300_000, seed=0):
     """PNG of the per-point angle error (degrees) against `reference`, with a colour bar and the
     RMSE over all points in the title; errors above `vmax` share the top colour."""
+    if not 0 < vmax < np.inf:  # 0, NaN or inf would give a one-colour picture, a negative one matplotlib's error
+        raise ValueError(f"vmax (--max-error) must be a positive, finite number of degrees, got {vmax!r}")
     pts, nrm = _pair(points, normals)
     _, ref = _pair(points, reference)
     err = angle_errors(nrm, ref, oriented)
