@@ -567,6 +567,8 @@ def test_odd_keyword_values_get_clear_errors(model, cloud):
         estimate_normals(cloud, **run, batch_size=True)
     with pytest.raises(ValueError, match=r"cover_candidates must be a pair \(first, max\) of positive integers, got 5"):
         estimate_normals(cloud, **run, cover_candidates=5)
+    with pytest.raises(ValueError, match="viewpoint orients the normals; pass oriented=True as well"):
+        estimate_normals(cloud, **run, viewpoint=(0.0, 0.0, 5.0))  # would come back unoriented, silently
     with pytest.raises(TypeError, match=r"model must be an MSECNet .*load_pretrained\(name\).*, got str"):
         estimate_normals(cloud, **{**run, "model": "msecnet-d512-suite"})
     # numpy integers are integers (as for ops.knn's k)

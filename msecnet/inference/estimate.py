@@ -80,6 +80,8 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
         raise ValueError(f"unknown merge {merge!r}; choose one of {sorted(MERGES)}")
     if batch_size is not None:
         _check_positive(batch_size=batch_size)
+    if viewpoint is not None and not oriented:
+        raise ValueError("viewpoint orients the normals; pass oriented=True as well")
     if cover_candidates is not None and np.shape(cover_candidates) != (2,):
         raise ValueError(f"cover_candidates must be a pair (first, max) of positive integers, got {cover_candidates!r}")
     device = _resolve_device(device, model, tensor)
