@@ -41,7 +41,7 @@ def _as_points(points, device):
 def neighbourhoods(points, k, query_idx=None):
     """kNN rows (m, k) of `points` for the query rows (all points by default). float64 clouds on
     CUDA are searched in float32 (the widest type of the CUDA kNN; `estimate_normals_classical`
-    centres them first so the coordinates keep their precision); the fits still run in the
+    centres and scales them first, so the coordinates keep their precision); the fits run in the
     caller's dtype."""
     n = points.shape[0]
     if points.is_cuda and points.dtype == torch.float64:
@@ -50,9 +50,9 @@ def neighbourhoods(points, k, query_idx=None):
     query = points if query_idx is None else points[query_idx]
     # The native kernels take every query at once; the pure-PyTorch reference materialises
     # (queries x n) distances, so it gets query blocks that keep that matrix near 2^24 entries.
-    step = query.shape[0] if ops.get_backend() == "native" else max(1, (1 << 24) // max(n, 1))
+    step = max(1, query.shape[0]) if ops.get_backend() == "native" else max(1, (1 << 24) // max(n, 1))
     blocks = []
-    for s in range(0, query.shape[0], step):
+    for s in range(0, max(1, query.shape[0]), step):  # an empty query still gets its (0, k) block
         q = query[s:s + step]
         q_offsets = torch.tensor([q.shape[0]], dtype=torch.int32, device=points.device)
         blocks.append(ops.knn(q, q_offsets, points, offsets, k)[0])
@@ -112,7 +112,8 @@ def estimate_normals_classical(points, method="pca", k=None, query_idx=None, dev
     points = normalised(points, points.device, points.dtype)
     if query_idx is not None:
         query_idx = torch.as_tensor(query_idx, device=points.device)
-        if query_idx.is_floating_point() or query_idx.is_complex() or query_idx.dtype == torch.bool:
+        if query_idx.numel() and (query_idx.is_floating_point() or query_idx.is_complex()
+                                  or query_idx.dtype == torch.bool):  # [] comes as float32
             # a cast would truncate 1.5 to row 1 and read a mask's True/False as rows 1 and 0
             raise ValueError(f"query_idx must be integer row indices, got {str(query_idx.dtype).replace('torch.', '')}"
                              " (for a boolean mask pass np.flatnonzero(mask))")

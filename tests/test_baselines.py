@@ -101,6 +101,12 @@ def test_duplicate_points_give_finite_normals():
         assert torch.isfinite(estimate_normals_classical(p, method, 16)).all()
 
 
+def test_an_empty_query_gives_no_normals():
+    p, _ = _paraboloid(500, seed=1)
+    for query in ([], np.zeros(0, np.int64)):  # the filter kept no point
+        assert estimate_normals_classical(p, "pca", 8, query_idx=query).shape == (0, 3)
+
+
 def test_numpy_integers_are_integers():
     p, _ = _paraboloid(500, seed=1)
     np.testing.assert_array_equal(estimate_normals_classical(p, "jet", np.int64(12), query_idx=np.int32([4, 2])),
