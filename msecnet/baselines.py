@@ -29,6 +29,8 @@ def _as_points(points, device):
         points = torch.from_numpy(np.ascontiguousarray(points))
     if not isinstance(points, torch.Tensor):
         raise TypeError(f"points must be a torch.Tensor or numpy array, got {type(points).__name__}")
+    if points.is_complex() or points.dtype == torch.bool:
+        raise TypeError(f"points must hold real coordinates, got dtype {points.dtype}")
     if points.dim() != 2 or points.shape[1] != 3:
         raise ValueError(f"points must have shape (n, 3), got {tuple(points.shape)}")
     if not points.is_floating_point():

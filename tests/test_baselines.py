@@ -85,6 +85,8 @@ def test_bad_input_errors():
         estimate_normals_classical(p, "mls", 8)
     with pytest.raises(ValueError, match=r"shape \(n, 3\)"):
         estimate_normals_classical(p[:, :2], "pca", 3)
+    with pytest.raises(TypeError, match="points must hold real coordinates, got dtype torch.bool"):
+        estimate_normals_classical(p > 0, "pca", 4)  # as estimate_normals: not a lattice of 0s and 1s
     with pytest.raises(ValueError, match="query_idx must be integer row indices, got bool"):
         estimate_normals_classical(p, "pca", 4, query_idx=np.ones(10, bool))  # a mask would read as rows 0 and 1
     with pytest.raises(ValueError, match="query_idx must be integer row indices, got float"):
