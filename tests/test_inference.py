@@ -553,7 +553,7 @@ def test_the_meta_device_is_refused_before_the_model_moves(model, cloud):
         estimate_normals(torch.from_numpy(cloud).to("meta"), model=model, device="cpu", patch_size=PATCH)
 
 
-def test_odd_keyword_values_get_clear_errors(model, cloud):
+def test_odd_keyword_values_get_clear_errors(numpy_normals, model, cloud):
     run = dict(model=model, device="cpu", patch_size=PATCH)
     with pytest.raises(ValueError, match="seed must be an integer .*, got None"):
         estimate_normals(cloud, **{**run, "seed": None})
@@ -565,7 +565,7 @@ def test_odd_keyword_values_get_clear_errors(model, cloud):
         estimate_normals(cloud, **{**run, "patch_size": 0})
     with pytest.raises(ValueError, match="batch_size must be a positive integer, got True"):
         estimate_normals(cloud, **run, batch_size=True)
-    with pytest.raises(ValueError, match=r"cover_candidates must be a pair \(first, max\) of positive integers, got 5"):
+    with pytest.raises(ValueError, match=r"cover_candidates must be a pair \(first, max\) .*, got 5"):
         estimate_normals(cloud, **run, cover_candidates=5)
     with pytest.raises(ValueError, match="viewpoint orients the normals; pass oriented=True as well"):
         estimate_normals(cloud, **run, viewpoint=(0.0, 0.0, 5.0))  # would come back unoriented, silently
@@ -574,4 +574,4 @@ def test_odd_keyword_values_get_clear_errors(model, cloud):
     # numpy integers are integers (as for ops.knn's k)
     normals = estimate_normals(cloud, **{**run, "patch_size": np.int64(PATCH)}, batch_size=np.int64(16),
                                seed=np.int64(0))
-    np.testing.assert_array_equal(normals, estimate_normals(cloud, **run, batch_size=16, seed=0))
+    np.testing.assert_array_equal(normals, numpy_normals)
