@@ -33,7 +33,7 @@ def predict_normals(points, method, k=None, device=None, query_idx=None, **model
     if method in ("pca", "jet"):
         if model_kwargs:
             raise ValueError(f"{method} takes no model options (got {', '.join(model_kwargs)})")
-        from ..baselines import estimate_normals_classical  # which centres float64 points itself
+        from ..baselines import estimate_normals_classical  # which centres and scales the points itself
         normals = estimate_normals_classical(points, method, k, query_idx=query_idx, device=device)
         return normals.float().cpu().numpy()
     if method == "msecnet":
