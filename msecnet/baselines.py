@@ -9,10 +9,14 @@ baseline scripts (CGAL jet/PCA) add 128 / 256 / 512 / 1024, and the PCA/Jet rows
 papers (MSECNet's Table 1 included) come from those runs; Open3D's examples use 30. Our benchmark
 table runs k = 16, 32, 64, 128, 256 (`benchmarks/bench_baselines.py`).
 """
+import numbers
+
 import numpy as np
 import torch
 
 from . import ops
+from .inference.estimate import normalised
+from .ops import _checks
 
 METHODS = ("pca", "jet")
 DEFAULT_K = {"pca": 16, "jet": 16}
@@ -25,6 +29,8 @@ def _as_points(points, device):
         points = torch.from_numpy(np.ascontiguousarray(points))
     if not isinstance(points, torch.Tensor):
         raise TypeError(f"points must be a torch.Tensor or numpy array, got {type(points).__name__}")
+    if points.is_complex() or points.dtype == torch.bool:
+        raise TypeError(f"points must hold real coordinates, got dtype {points.dtype}")
     if points.dim() != 2 or points.shape[1] != 3:
         raise ValueError(f"points must have shape (n, 3), got {tuple(points.shape)}")
     if not points.is_floating_point():
@@ -36,18 +42,19 @@ def _as_points(points, device):
 
 def neighbourhoods(points, k, query_idx=None):
     """kNN rows (m, k) of `points` for the query rows (all points by default). float64 clouds on
-    CUDA are searched in float32 (the widest type of the CUDA kNN), about their centre so the
-    coordinates keep their precision; the fits still run in the caller's dtype."""
+    CUDA are searched in float32 (the widest type of the CUDA kNN; `estimate_normals_classical`
+    centres and scales them first, so the coordinates keep their precision); the fits run in the
+    caller's dtype."""
     n = points.shape[0]
     if points.is_cuda and points.dtype == torch.float64:
-        points = (points - (points.amin(0) + points.amax(0)) / 2).float()
+        points = points.float()
     offsets = torch.tensor([n], dtype=torch.int32, device=points.device)
     query = points if query_idx is None else points[query_idx]
     # The native kernels take every query at once; the pure-PyTorch reference materialises
     # (queries x n) distances, so it gets query blocks that keep that matrix near 2^24 entries.
-    step = query.shape[0] if ops.get_backend() == "native" else max(1, (1 << 24) // max(n, 1))
+    step = max(1, query.shape[0]) if ops.get_backend() == "native" else max(1, (1 << 24) // max(n, 1))
     blocks = []
-    for s in range(0, query.shape[0], step):
+    for s in range(0, max(1, query.shape[0]), step):  # an empty query still gets its (0, k) block
         q = query[s:s + step]
         q_offsets = torch.tensor([q.shape[0]], dtype=torch.int32, device=points.device)
         blocks.append(ops.knn(q, q_offsets, points, offsets, k)[0])
@@ -94,14 +101,25 @@ def estimate_normals_classical(points, method="pca", k=None, query_idx=None, dev
         raise ValueError(f"unknown classical method {method!r}; choose one of {', '.join(METHODS)}")
     k = DEFAULT_K[method] if k is None else k
     minimum = JET_TERMS if method == "jet" else 3
-    if not isinstance(k, int) or k < minimum:
+    if not isinstance(k, numbers.Integral) or isinstance(k, bool) or k < minimum:  # numpy integers are fine
         raise ValueError(f"{method} needs an integer k >= {minimum} neighbours, got {k!r}")
     points = _as_points(points, device)
     n = points.shape[0]
     if n < k:
         raise ValueError(f"the cloud has {n} points but k = {k} neighbours were asked for; use a smaller --k")
+    _checks.check_points("points", points)  # before a NaN spreads through the centre to every row
+    # Normals depend on neither position nor scale: centred in float64 and scaled by a power of two
+    # (as for MSECNet), so a georeferenced scan keeps its precision in the kNN and in float32 fits,
+    # and the squared distances of float32 clouds near 1e20 or 1e-30 wide do not overflow or underflow
+    points = normalised(points, points.device, points.dtype)
     if query_idx is not None:
-        query_idx = torch.as_tensor(query_idx, dtype=torch.int64, device=points.device)
+        query_idx = torch.as_tensor(query_idx, device=points.device)
+        if query_idx.numel() and (query_idx.is_floating_point() or query_idx.is_complex()
+                                  or query_idx.dtype == torch.bool):  # [] comes as float32
+            # a cast would truncate 1.5 to row 1 and read a mask's True/False as rows 1 and 0
+            raise ValueError(f"query_idx must be integer row indices, got {str(query_idx.dtype).replace('torch.', '')}"
+                             " (for a boolean mask pass np.flatnonzero(mask))")
+        query_idx = query_idx.long()
     idx = neighbourhoods(points, k, query_idx)
     centres = points if query_idx is None else points[query_idx]
     estimator = _ESTIMATORS[method]

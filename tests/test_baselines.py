@@ -77,15 +77,23 @@ def test_bad_input_errors():
     p = np.random.default_rng(0).normal(size=(10, 3))
     with pytest.raises(ValueError, match="only 10 points|has 10 points"):
         estimate_normals_classical(p, "pca", 16)
+    with pytest.raises(ValueError, match="has 0 points"):
+        estimate_normals_classical(p[:0], "pca", 16)
     with pytest.raises(ValueError, match="jet needs an integer k >= 6"):
         estimate_normals_classical(p, "jet", 4)
     with pytest.raises(ValueError, match="unknown classical method"):
         estimate_normals_classical(p, "mls", 8)
     with pytest.raises(ValueError, match=r"shape \(n, 3\)"):
         estimate_normals_classical(p[:, :2], "pca", 3)
+    with pytest.raises(TypeError, match="points must hold real coordinates, got dtype torch.bool"):
+        estimate_normals_classical(p > 0, "pca", 4)  # as estimate_normals: not a lattice of 0s and 1s
+    with pytest.raises(ValueError, match="query_idx must be integer row indices, got bool"):
+        estimate_normals_classical(p, "pca", 4, query_idx=np.ones(10, bool))  # a mask would read as rows 0 and 1
+    with pytest.raises(ValueError, match="query_idx must be integer row indices, got float"):
+        estimate_normals_classical(p, "pca", 4, query_idx=[1.5])
     bad = p.copy()
     bad[3, 1] = np.nan
-    with pytest.raises(ValueError, match="NaN"):
+    with pytest.raises(ValueError, match=r"points contains NaN or Inf coordinates \(first bad rows: \[3\]\)"):
         estimate_normals_classical(bad, "pca", 4)
 
 
@@ -93,6 +101,18 @@ def test_duplicate_points_give_finite_normals():
     p = np.repeat(np.random.default_rng(0).normal(size=(50, 3)), 20, axis=0)
     for method in ("pca", "jet"):
         assert torch.isfinite(estimate_normals_classical(p, method, 16)).all()
+
+
+def test_an_empty_query_gives_no_normals():
+    p, _ = _paraboloid(500, seed=1)
+    for query in ([], np.zeros(0, np.int64)):  # the filter kept no point
+        assert estimate_normals_classical(p, "pca", 8, query_idx=query).shape == (0, 3)
+
+
+def test_numpy_integers_are_integers():
+    p, _ = _paraboloid(500, seed=1)
+    np.testing.assert_array_equal(estimate_normals_classical(p, "jet", np.int64(12), query_idx=np.int32([4, 2])),
+                                  estimate_normals_classical(p, "jet", 12, query_idx=[4, 2]))
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
@@ -118,3 +138,31 @@ def test_pca_matches_open3d_on_official_armadillo(shared_dir, built_backend):
     assert _angles(ours, theirs).max() < 0.01
     rmse = lambda n: np.sqrt(np.mean(_angles(n, shape.normals[query]) ** 2))  # noqa: E731
     assert abs(rmse(ours) - rmse(theirs)) < 0.01
+
+
+@pytest.mark.parametrize("method", ["pca", "jet"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_georeferenced_float64_cloud_gives_the_normals_of_the_unshifted_one(method, dtype):
+    """A radius-2 sphere at UTM-like coordinates in float64, called directly (not through
+    predict_normals): centred in float64 inside, so fits in float32 do not see the offset either."""
+    rng = np.random.default_rng(6)
+    p = rng.normal(size=(3000, 3))
+    p *= 2 / np.linalg.norm(p, axis=1, keepdims=True)
+    near = estimate_normals_classical(p, method, 16, dtype=dtype).numpy()
+    far = estimate_normals_classical(p + [512345.0, 4123456.0, 250.0], method, 16, dtype=dtype).numpy()
+    assert np.linalg.norm(np.cross(far, near), axis=1).max() < 1e-6  # sines: exact at tiny angles
+    assert _angles(far, p).max() < 5  # radial, the sphere's normals
+
+
+@pytest.mark.parametrize("method", ["pca", "jet"])
+@pytest.mark.parametrize("scale", [1e20, 1e-30])
+def test_float32_clouds_of_any_unit_give_the_same_normals(method, scale):
+    """Squared distances of a float32 cloud 1e20 wide overflow and those of one 1e-30 wide underflow,
+    so every neighbour would tie; scaled by a power of two inside, they give the normals of the cloud
+    at unit size (README: any finite coordinates work)."""
+    rng = np.random.default_rng(6)
+    p = rng.normal(size=(3000, 3))
+    p *= 2 / np.linalg.norm(p, axis=1, keepdims=True)
+    unit = estimate_normals_classical(p.astype(np.float32), method, 16).numpy()
+    scaled = estimate_normals_classical((p * scale).astype(np.float32), method, 16).numpy()
+    assert np.linalg.norm(np.cross(scaled, unit), axis=1).max() < 1e-4

@@ -19,7 +19,7 @@ from ..ops import _backend
 from ..patches import PATCH_SIZE, Patches, patches_from_neighbourhoods
 from ..utils import progress as progress_bar
 from . import graphs
-from .cover import cover_passes
+from .cover import _check_positive, cover_passes
 from .merge import MERGES, NormalMerger
 
 PRECISIONS = {"fp32": None, "tf32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
@@ -68,15 +68,21 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
     timings: optional dict that receives seconds per stage ("cover", "patches", "forward",
         "merge"), with device synchronisation between stages (for benchmarks; slightly slower).
     """
+    if model is not None and not isinstance(model, torch.nn.Module):
+        raise TypeError(f"model must be an MSECNet (msecnet.load_pretrained(name) loads shipped weights by name), "
+                        f"got {type(model).__name__}")
+    _check_positive(patch_size=patch_size)
     tensor, restore = _as_tensor(points)
     _check_points(tensor, patch_size)
     if precision not in PRECISIONS:
         raise ValueError(f"unknown precision {precision!r}; choose one of {sorted(PRECISIONS)}")
     if merge not in MERGES:
         raise ValueError(f"unknown merge {merge!r}; choose one of {sorted(MERGES)}")
-    if batch_size is not None and (not isinstance(batch_size, int) or batch_size < 1):
-        raise ValueError(f"batch_size must be a positive integer or None, got {batch_size!r}")
-    if cover_candidates is not None and len(tuple(cover_candidates)) != 2:
+    if batch_size is not None:
+        _check_positive(batch_size=batch_size)
+    if viewpoint is not None and not oriented:
+        raise ValueError("viewpoint orients the normals; pass oriented=True as well")
+    if cover_candidates is not None and np.shape(cover_candidates) != (2,):
         raise ValueError(f"cover_candidates must be a pair (first, max) of positive integers, got {cover_candidates!r}")
     device = _resolve_device(device, model, tensor)
     batch_size = batch_size or default_batch_size(device)
@@ -202,8 +208,8 @@ class _SideStream:
         return patches
 
 
-def normalised(points, device):
-    """float32 points on `device`, their bounding box centred on the origin and scaled by a power of
+def normalised(points, device, dtype=torch.float32):
+    """`dtype` points on `device`, their bounding box centred on the origin and scaled by a power of
     two to a half-side in [0.5, 1). Normals do not depend on position or scale (patches are centred
     and scaled into the unit ball), but float32 does: the shift in float64 keeps far-from-origin
     scans (UTM coordinates) precise, and the scale keeps squared distances from overflowing (extents
@@ -214,7 +220,7 @@ def normalised(points, device):
     half_side = (high / 2 - low / 2).max()  # halves first: no overflow near the float64 limit
     # frexp(0) = (0, 0): coincident points stay as they are; -1000 keeps 2**-exponent a float64
     exponent = max(int(torch.frexp(half_side).exponent), -1000)
-    return ((xyz - (low / 2 + high / 2)) * 2.0 ** -exponent).float()
+    return ((xyz - (low / 2 + high / 2)) * 2.0 ** -exponent).to(dtype)
 
 
 def distinct_points(xyz):
@@ -245,6 +251,8 @@ def _as_tensor(points):
     if isinstance(points, torch.Tensor):
         if points.is_complex() or points.dtype == torch.bool:
             raise TypeError(f"points must hold real coordinates, got dtype {points.dtype}")
+        if points.is_meta:
+            raise ValueError("points are on the 'meta' device, which holds no values; give a cpu or cuda tensor")
         out_dtype = points.dtype if points.is_floating_point() else torch.float32
         device = points.device
         return points.detach(), lambda n: _unit(n.to(device=device, dtype=out_dtype))
@@ -295,6 +303,8 @@ def _resolve_device(device, model, points):
         device = points.device
     else:
         device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.type == "meta":  # checked before the model moves: Module.to would drop its weights in place
+        raise ValueError("device 'meta' holds no values; use cpu or cuda")
     if device.type == "cuda" and not torch.cuda.is_available():
         raise RuntimeError("device 'cuda' was asked for but this torch has no usable CUDA device; use --device cpu")
     if device.type == "cuda" and device.index is None:  # "cuda" = the current device, as tensors name it
