@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from . import ops
-from .inference.estimate import normalised
+from .inference.estimate import array_tensor, normalised
 from .ops import _checks
 
 METHODS = ("pca", "jet")
@@ -26,7 +26,7 @@ _CHUNK_ELEMENTS = 1 << 22  # neighbour coordinates per processing chunk (bounds 
 
 def _as_points(points, device):
     if isinstance(points, np.ndarray):
-        points = torch.from_numpy(np.ascontiguousarray(points))
+        points = array_tensor(points)
     if not isinstance(points, torch.Tensor):
         raise TypeError(f"points must be a torch.Tensor or numpy array, got {type(points).__name__}")
     if points.is_complex() or points.dtype == torch.bool:

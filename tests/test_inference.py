@@ -6,6 +6,7 @@ import math
 import os
 import subprocess
 import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -515,6 +516,34 @@ def test_cli_options_are_checked_by_the_parser(option, message, tmp_path, capsys
     with pytest.raises(SystemExit):
         cli_main(["predict", str(tmp_path / "any.ply"), *option])
     assert message in capsys.readouterr().err
+
+
+def test_read_only_arrays_are_taken_without_a_warning(model, cloud):
+    """np.load(mmap_mode="r") gives read-only arrays; torch.from_numpy warns about those."""
+    from msecnet.baselines import estimate_normals_classical
+    from msecnet.surface.orient import orient_normals
+    frozen = cloud.astype(np.float64)
+    frozen.flags.writeable = False
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        normals = estimate_normals(frozen, model=model, device="cpu", patch_size=PATCH, seed=0)
+        estimate_normals_classical(frozen, "pca")
+        orient_normals(frozen, normals)
+
+
+def test_far_outliers_leave_a_georeferenced_scan_its_precision(numpy_normals, model, cloud):
+    """Missing returns stored at (0, 0, 0) of a UTM scan: a bounding-box centre lies halfway to them,
+    where float32's steps are 0.25, and the scan's normals came out 22 degrees off (median). The
+    median of the distinct values stays on the scan. (The outliers' own patch and the cover they
+    shift still change some rows, as any extra point would.)"""
+    from msecnet.inference.estimate import normalised
+    moved = np.concatenate([cloud.astype(np.float64) + [512345.0, 4123456.0, 250.0], np.zeros((100, 3))])
+    scan = normalised(torch.from_numpy(moved), "cpu")[:len(cloud)].double().numpy()
+    scan, expected = scan - scan.mean(0), cloud - cloud.mean(0, dtype=np.float64)
+    np.testing.assert_allclose(scan * (np.linalg.norm(expected) / np.linalg.norm(scan)), expected, atol=1e-5)
+    normals = estimate_normals(moved, model=model, device="cpu", patch_size=PATCH, seed=0)[:len(cloud)]
+    cosine = np.clip(np.abs((normals * numpy_normals).sum(1)), 0, 1)
+    assert np.median(np.degrees(np.arccos(cosine))) < 1e-3
 
 
 def test_cli_predict_keeps_georeferenced_coordinates(weights_file, tmp_path, capsys):

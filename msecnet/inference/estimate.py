@@ -209,18 +209,39 @@ class _SideStream:
 
 
 def normalised(points, device, dtype=torch.float32):
-    """`dtype` points on `device`, their bounding box centred on the origin and scaled by a power of
-    two to a half-side in [0.5, 1). Normals do not depend on position or scale (patches are centred
-    and scaled into the unit ball), but float32 does: the shift in float64 keeps far-from-origin
-    scans (UTM coordinates) precise, and the scale keeps squared distances from overflowing (extents
-    near 1e20) or underflowing (near 1e-20), where every distance would tie and the cover would need
-    one patch per point. A power of two changes no rounding, so ordinary clouds get the same bits."""
-    xyz = torch.as_tensor(points).to(device=device, dtype=torch.float64)
-    low, high = xyz.amin(0), xyz.amax(0)
-    half_side = (high / 2 - low / 2).max()  # halves first: no overflow near the float64 limit
+    """`dtype` points on `device`, centred on the per-axis median of their distinct coordinate values
+    and scaled by a power of two to a half-extent in [0.5, 1). Normals do not depend on position or
+    scale (patches are centred and scaled into the unit ball), but float32 does: the shift in float64
+    keeps far-from-origin scans (UTM coordinates) precise, and the scale keeps squared distances from
+    overflowing (extents near 1e20) or underflowing (near 1e-20), where every distance would tie and
+    the cover would need one patch per point. The median, not the bounding box's midpoint, because a
+    few far points (missing returns stored at the origin of a georeferenced scan) would put the
+    midpoint halfway to them and round the scan itself to float32's steps there; distinct values,
+    so that adding copies of existing points changes no bits. A power of two changes no rounding."""
+    xyz = (points if isinstance(points, torch.Tensor) else array_tensor(points)).to(device=device, dtype=torch.float64)
+    centre = _distinct_median(xyz)
+    half_side = torch.maximum(xyz.amax(0) - centre, centre - xyz.amin(0)).max()
     # frexp(0) = (0, 0): coincident points stay as they are; -1000 keeps 2**-exponent a float64
     exponent = max(int(torch.frexp(half_side).exponent), -1000)
-    return ((xyz - (low / 2 + high / 2)) * 2.0 ** -exponent).to(dtype)
+    return ((xyz - centre) * 2.0 ** -exponent).to(dtype)
+
+
+def array_tensor(array, dtype=None):
+    """torch.from_numpy of `array` (contiguous, `dtype`), copied when numpy marks it read-only (a memmap,
+    np.load(mmap_mode="r"), a broadcast view): nothing here writes to it, but torch warns that writing
+    would be undefined, which alarms whoever passed it."""
+    array = np.ascontiguousarray(array, dtype=dtype)
+    return torch.from_numpy(array if array.flags.writeable else array.copy())
+
+
+def _distinct_median(xyz):
+    """(3,) the lower median of each column's distinct values, on the device without a host sync."""
+    values = torch.sort(xyz, dim=0).values
+    new = torch.ones_like(values, dtype=torch.bool)
+    new[1:] = values[1:] != values[:-1]
+    rank = new.cumsum(0) - 1  # each row's rank among its column's distinct values
+    first_at_median = torch.searchsorted(rank.T.contiguous(), (rank[-1] // 2)[:, None])  # (3, 1)
+    return values.gather(0, first_at_median.T)[0]
 
 
 def distinct_points(xyz):
@@ -260,7 +281,7 @@ def _as_tensor(points):
     if not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
         raise TypeError(f"points must be a numeric (n, 3) array or tensor, got dtype {array.dtype}")
     out_dtype = torch.float64 if array.dtype == np.float64 else torch.float32
-    return (torch.from_numpy(np.ascontiguousarray(array, dtype=np.float64)),
+    return (array_tensor(array, np.float64),
             lambda n: _unit(n.to(dtype=out_dtype)).cpu().numpy())
 
 
