@@ -43,8 +43,9 @@ def atomic_write(path, write_fn, overwrite=False, mode="wb"):
 
 def _refuse_existing(path):
     if os.path.exists(path):
-        raise FileExistsError(f"{path} already exists; refusing to overwrite it (pass overwrite=True "
-                              "or choose another output path)")
+        # reached from the CLI too (a file made after its up-front check, a duplicate in its arguments)
+        raise FileExistsError(f"{path} already exists; refusing to overwrite it (pass --overwrite, or "
+                              "overwrite=True in Python, or choose another output path)")
 
 
 def write_text(path, text, overwrite=False):

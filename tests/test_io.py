@@ -44,7 +44,8 @@ def test_writers_refuse_to_overwrite(tmp_path):
     p, _ = _cloud()
     io.write_point_cloud(tmp_path / "a.xyz", p)
     before = (tmp_path / "a.xyz").read_bytes()
-    with pytest.raises(FileExistsError, match="overwrite"):
+    # the CLI reaches this refusal too (e.g. `data sample --variants clean clean`): both spellings
+    with pytest.raises(FileExistsError, match=r"a.xyz already exists.*pass --overwrite, or overwrite=True in Python"):
         io.write_point_cloud(tmp_path / "a.xyz", p + 5)
     assert (tmp_path / "a.xyz").read_bytes() == before
     assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
