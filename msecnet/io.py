@@ -244,16 +244,25 @@ def read_pcpnet_shape(folder, name, use_cache=True, fields=("normals", "curv", "
 
 
 def write_pcpnet_shape(folder, name, points, normals=None, curv=None, pidx=None, overwrite=False):
-    """Write the PCPNet files of one cloud (%.6f text as in the release); returns the paths written."""
-    written = []
-    for field, value, fmt in (("points", points, "%.6f"), ("normals", normals, "%.6f"),
-                              ("curv", curv, "%.6f"), ("pidx", pidx, "%d")):
-        if value is None:
-            continue
-        path = pcpnet_file(folder, name, field)
-        write_text_array(path, value, fmt=fmt, overwrite=overwrite)
-        written.append(path)
-    return written
+    """Write the PCPNet files of one cloud (%.6f text as in the release); returns the paths written.
+    The cloud is written as a whole: without `overwrite` any existing file of it is refused before
+    any is written; with it, the files of the old cloud that this one lacks are removed (an old .pidx
+    must not pass for this cloud's). The .xyz, which makes the cloud exist for `read_pcpnet_shape`,
+    goes first and comes back last, so an interrupted write leaves the old cloud, none, or the new."""
+    values = {"points": points, "normals": normals, "curv": curv, "pidx": pidx}
+    paths = {field: pcpnet_file(folder, name, field) for field in values}
+    if not overwrite:
+        for path in paths.values():
+            _refuse_existing(path)
+    texts = {field: format_rows(value, "%d" if field == "pidx" else "%.6f")
+             for field, value in values.items() if value is not None}
+    for path in paths.values():
+        if os.path.exists(path):
+            os.remove(path)
+    for field in ("normals", "curv", "pidx", "points"):
+        if field in texts:
+            write_text(paths[field], texts[field], overwrite=True)
+    return [paths[field] for field in ("points", "normals", "curv", "pidx") if field in texts]
 
 
 # --------------------------------------------------------------------------------------------- PLY

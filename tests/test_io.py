@@ -40,6 +40,32 @@ def test_pcpnet_shape_roundtrip_and_cache(tmp_path):
     np.testing.assert_allclose(io.read_pcpnet_shape(tmp_path, "s").points, p + 1, atol=1e-6)
 
 
+def test_pcpnet_shape_is_written_whole_or_not_at_all(tmp_path, monkeypatch):
+    p, n = _cloud(50)
+    # one file of the cloud exists: refused before any file is written
+    (tmp_path / "s.pidx").write_text("3\n")
+    with pytest.raises(FileExistsError, match=r"s.pidx already exists"):
+        io.write_pcpnet_shape(tmp_path, "s", p, n)
+    assert sorted(os.listdir(tmp_path)) == ["s.pidx"]
+    # replacing a cloud replaces all of it: an old .pidx must not pass for the new cloud's
+    io.write_pcpnet_shape(tmp_path, "s", p, n, overwrite=True)
+    assert io.read_pcpnet_shape(tmp_path, "s").pidx is None
+    # an interrupted write leaves the old cloud or none, never new points with old (or no) normals
+    real = io.atomic_write
+
+    def interrupted(path, *args, **kwargs):
+        if str(path).endswith(".normals"):
+            raise KeyboardInterrupt
+        real(path, *args, **kwargs)
+
+    monkeypatch.setattr(io, "atomic_write", interrupted)
+    for folder, overwrite in ((tmp_path, True), (tmp_path / "new", False)):
+        with pytest.raises(KeyboardInterrupt):
+            io.write_pcpnet_shape(folder, "s", p + 1, n, overwrite=overwrite)
+        with pytest.raises(FileNotFoundError, match="no such file"):
+            io.read_pcpnet_shape(folder, "s")
+
+
 def test_writers_refuse_to_overwrite(tmp_path):
     p, _ = _cloud()
     io.write_point_cloud(tmp_path / "a.xyz", p)

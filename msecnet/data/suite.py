@@ -513,7 +513,7 @@ def sample_user_mesh(mesh_path, out_dir, name=None, n_points=N_POINTS, n_eval=N_
     for suffix in suffixes:
         if suffix not in VARIANTS:
             raise ValueError(f"unknown variant suffix {suffix!r}; choose from {list(VARIANTS)}")
-        for field in ("points", "normals", "pidx"):
+        for field in ("points", "normals", "curv", "pidx"):  # every file write_pcpnet_shape refuses
             path = io.pcpnet_file(out_dir, name + suffix, field)
             if os.path.exists(path) and not overwrite:
                 raise FileExistsError(f"{path} already exists; pass --overwrite (overwrite=True) to replace "
