@@ -44,8 +44,11 @@ def save_weights(model, path, card, half=None):
 
 def load_weights(path, device="cpu"):
     """Build the model stored in a weights file (checking the sha256 of its card when present)."""
+    from .inference.estimate import _resolve_device
     from .model import MSECNet, MSECNetConfig
 
+    if device is not None:  # a missing GPU said plainly, not as torch's AssertionError after the load
+        device = _resolve_device(device, None, None)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no weights file at {path}")
     card_path = os.path.splitext(path)[0] + ".json"
@@ -54,7 +57,10 @@ def load_weights(path, device="cpu"):
         with open(card_path) as f:
             card = json.load(f)
         if card.get("sha256") and card["sha256"] != file_sha256(path):
-            raise RuntimeError(f"{path} does not match the sha256 in {card_path}: the file is corrupt; reinstall msecnet")
+            if os.path.realpath(os.path.dirname(path)) == os.path.realpath(WEIGHTS_DIR):
+                raise RuntimeError(f"{path} does not match the sha256 in {card_path}: the file is corrupt; reinstall msecnet")
+            raise RuntimeError(f"{path} does not match the sha256 in {card_path}: the file is corrupt or was replaced "
+                               f"without its card; export the weights again, or remove {card_path} to load them unchecked")
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # EOFError, UnpicklingError, zip errors: torch's texts suggest unsafe loading

@@ -315,6 +315,40 @@ def test_kept_eval_weights_follow_changes_of_the_parameters():
         torch.testing.assert_close(model(xyz), other(xyz))
 
 
+# --------------------------------------------------------------------------------- weights files
+@pytest.fixture(scope="module")
+def weights_file(tmp_path_factory):
+    from msecnet.pretrained import save_weights
+    path = str(tmp_path_factory.mktemp("weights") / "mine.pt")
+    save_weights(MSECNet(256), path, card={"note": "a user's own weights"})
+    return path
+
+
+def test_weights_on_a_missing_gpu_are_refused_clearly(weights_file, monkeypatch):
+    from msecnet.pretrained import load_pretrained, load_weights
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # as on a CPU-only torch
+    for load in (lambda: load_weights(weights_file, device="cuda"), lambda: load_pretrained(device="cuda")):
+        with pytest.raises(RuntimeError, match="no usable CUDA device; use --device cpu"):
+            load()
+
+
+def test_a_users_weights_with_a_stale_card_name_the_fix(weights_file, tmp_path, monkeypatch):
+    import json
+    import shutil
+    from msecnet import pretrained
+    from msecnet.pretrained import load_weights
+    path = str(tmp_path / "mine.pt")
+    shutil.copy(weights_file, path)
+    with open(tmp_path / "mine.json", "w") as f:
+        json.dump({"sha256": "0" * 64}, f)  # the card of another export
+    with pytest.raises(RuntimeError, match=r"does not match the sha256 in .*mine.json.*export the weights again, "
+                                           r"or remove .*mine.json to load them unchecked"):
+        load_weights(path)
+    monkeypatch.setattr(pretrained, "WEIGHTS_DIR", str(tmp_path))  # as if shipped: the installation is broken
+    with pytest.raises(RuntimeError, match="the file is corrupt; reinstall msecnet"):
+        load_weights(path)
+
+
 def test_loss_equals_a_direct_numpy_computation():
     g = torch.Generator().manual_seed(7)
     pred = torch.randn(3, 11, 3, generator=g, dtype=torch.float64)
