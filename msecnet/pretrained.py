@@ -24,7 +24,10 @@ def available():
 def save_weights(model, path, card, half=None):
     """Write `path` (.pt) and its model card (.json beside it). `half=None` stores float16 only when
     float32 would exceed 16 MB."""
-    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    path = os.fspath(path)
+    # float32 whatever the model's dtype (float64, bfloat16): the card's dtype and the size test count on it
+    state = {k: v.detach().cpu().float() if v.is_floating_point() else v.detach().cpu()
+             for k, v in model.state_dict().items()}
     fp32_bytes = sum(v.numel() * v.element_size() for v in state.values())
     if half is None:
         half = fp32_bytes > MAX_BYTES * 0.98

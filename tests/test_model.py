@@ -349,6 +349,19 @@ def test_a_users_weights_with_a_stale_card_name_the_fix(weights_file, tmp_path, 
         load_weights(path)
 
 
+def test_weights_save_from_a_path_and_any_dtype(tmp_path):
+    from msecnet.pretrained import load_weights, save_weights
+    model = MSECNet(256)
+    expected = {k: v.clone() for k, v in model.state_dict().items()}
+    for dtype in (torch.float64, torch.bfloat16):  # stored as float32, as the card says
+        path = tmp_path / f"{dtype}.pt"  # a pathlib.Path
+        assert save_weights(model.to(dtype), path, card={})["dtype"] == "float32"
+        stored = torch.load(path, weights_only=True)["state_dict"]
+        assert {v.dtype for v in stored.values() if v.is_floating_point()} == {torch.float32}
+        if dtype == torch.float64:
+            torch.testing.assert_close(load_weights(path).state_dict(), expected, rtol=0, atol=0)
+
+
 def test_loss_equals_a_direct_numpy_computation():
     g = torch.Generator().manual_seed(7)
     pred = torch.randn(3, 11, 3, generator=g, dtype=torch.float64)
