@@ -57,8 +57,14 @@ def load_weights(path, device="cpu"):
     card_path = os.path.splitext(path)[0] + ".json"
     card = {}
     if os.path.isfile(card_path):
-        with open(card_path) as f:
-            card = json.load(f)
+        try:
+            with open(card_path) as f:
+                card = json.load(f)
+        except ValueError:  # not JSON (a notes file, a card cut short)
+            card = None
+        if not isinstance(card, dict):
+            raise ValueError(f"{card_path} (read as the card beside the weights) is not the model card of {path} "
+                             "(a JSON object); move it away or export the weights again")
         if card.get("sha256") and card["sha256"] != file_sha256(path):
             if os.path.realpath(os.path.dirname(path)) == os.path.realpath(WEIGHTS_DIR):
                 raise RuntimeError(f"{path} does not match the sha256 in {card_path}: the file is corrupt; reinstall msecnet")
@@ -69,10 +75,14 @@ def load_weights(path, device="cpu"):
     except Exception as e:  # EOFError, UnpicklingError, zip errors: torch's texts suggest unsafe loading
         raise ValueError(f"{path} is not a readable msecnet weights file ({type(e).__name__}); give a file "
                          "written by `msecnet export-weights` or a shipped name") from None
-    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
+    if not isinstance(blob, dict) or blob.get("format") != FORMAT or not {"config", "state_dict"} <= blob.keys():
         raise ValueError(f"{path} is not an msecnet weights file ({FORMAT})")
     model = MSECNet.from_config(MSECNetConfig.from_dict(blob["config"]))
-    model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in blob["state_dict"].items()})
+    try:
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in blob["state_dict"].items()})
+    except RuntimeError as e:  # missing, unexpected or mis-shaped tensors: torch's text names them
+        raise ValueError(f"{path}: its weights do not fit the model of its config ({e}); give a file written by "
+                         "`msecnet export-weights`") from None
     model.card = card
     return model.eval().to(device)
 

@@ -362,6 +362,25 @@ def test_weights_save_from_a_path_and_any_dtype(tmp_path):
             torch.testing.assert_close(load_weights(path).state_dict(), expected, rtol=0, atol=0)
 
 
+def test_broken_weights_files_name_the_problem(weights_file, tmp_path):
+    import shutil
+    from msecnet.pretrained import load_weights
+    path = str(tmp_path / "w.pt")
+    shutil.copy(weights_file, path)
+    for text in ("{not json", "[1, 2]"):  # a notes file beside the weights, a card cut short
+        (tmp_path / "w.json").write_text(text)
+        with pytest.raises(ValueError, match=r"w.json .*is not the model card of .*w.pt \(a JSON object\)"):
+            load_weights(path)
+    (tmp_path / "w.json").unlink()
+    blob = torch.load(path, weights_only=True)
+    torch.save(dict(blob, config=dict(blob["config"], d_fused=512)), path)
+    with pytest.raises(ValueError, match=r"(?s)w.pt: its weights do not fit the model of its config.*size mismatch"):
+        load_weights(path)
+    torch.save({"format": blob["format"], "config": blob["config"]}, path)
+    with pytest.raises(ValueError, match=r"w.pt is not an msecnet weights file"):
+        load_weights(path)
+
+
 def test_loss_equals_a_direct_numpy_computation():
     g = torch.Generator().manual_seed(7)
     pred = torch.randn(3, 11, 3, generator=g, dtype=torch.float64)
