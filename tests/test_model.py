@@ -99,6 +99,9 @@ def test_bad_input_is_rejected_clearly():
         model(torch.zeros(1, 5, 3))
     with pytest.raises(ValueError, match="NaN"):
         model(torch.full((1, 16, 3), float("nan")))
+    # training: the coarsest level's BatchNorm needs 2 rows (torch said "Expected more than 1 value per channel")
+    with pytest.raises(ValueError, match=r"in training .* at least 2 points at the coarsest level .*got \(1, 12, 3\)"):
+        model.train()(_patches(1, 12))
 
 
 def test_normalised_offsets_and_duplicate_guard():

@@ -260,6 +260,11 @@ class MSECNet(nn.Module):
     def forward(self, xyz):
         self._check_input(xyz)
         batch, n, _ = xyz.shape
+        coarsest = batch * (n >> (len(ENCODER_CHANNELS) - 1))
+        if self.training and self.config.backbone == "pointnet2" and coarsest < 2:  # BatchNorm's batch statistics
+            raise ValueError(f"in training MSECNet needs at least 2 points at the coarsest level (N // 8 per patch) "
+                             f"for its BatchNorms, got {tuple(xyz.shape)}; train on 2 or more patches or on patches "
+                             "of at least 16 points")
         xyz = xyz.to(self.head[0].weight.dtype)  # coordinates stay full precision under autocast
         fb, scales, msec_nb = self._backbone(xyz)
         if self.fusion is not None:
