@@ -82,10 +82,16 @@ def write_text_array(path, array, fmt="%.6f", overwrite=False, newline="\n"):
 
 
 # ----------------------------------------------------------------------------------------- reading
+def _open_text(path):
+    """A text file to read numbers or names from: a UTF-8 byte-order mark (Windows editors write one) is
+    skipped and bytes that are not UTF-8 (a Latin-1 comment) are replaced, so only the data can fail."""
+    return open(path, "r", encoding="utf-8-sig", errors="replace")
+
+
 def _first_bad_line(path, ncols):
     """Locate the first line that is not `ncols` numbers (slow path, only after a failed parse)."""
     first = None
-    with open(path, "r", errors="replace") as f:
+    with _open_text(path) as f:
         for lineno, line in enumerate(f, 1):
             fields = line.split()
             if not fields or fields[0].startswith("#"):
@@ -107,7 +113,7 @@ def _first_bad_line(path, ncols):
 
 def _pts_count_line(path):
     """1 when the first line of a Leica .pts file is its point count (a lone integer), else 0."""
-    with open(path, "r", errors="replace") as f:
+    with _open_text(path) as f:
         first = f.readline().split()
     return int(len(first) == 1 and first[0].isdigit())
 
@@ -122,7 +128,8 @@ def read_text_array(path, ncols=None, dtype=np.float64, skiprows=0):
     try:
         with warnings.catch_warnings():  # an empty file: numpy warns, then our error says it better
             warnings.simplefilter("ignore", UserWarning)
-            data = np.loadtxt(path, dtype=np.float64, comments="#", ndmin=2, skiprows=skiprows)
+            with _open_text(path) as f:
+                data = np.loadtxt(f, dtype=np.float64, comments="#", ndmin=2, skiprows=skiprows)
     except ValueError:
         lineno, why = _first_bad_line(path, ncols)
         where = f"line {lineno}" if lineno else "somewhere"
@@ -161,7 +168,7 @@ def read_list(path):
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path}: no such list file")
-    with open(path, "r", newline="") as f:
+    with _open_text(path) as f:
         names = [line.strip() for line in f.read().splitlines()]
     names = [n for n in names if n]
     if not names:

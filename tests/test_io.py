@@ -208,6 +208,22 @@ def test_leica_pts_and_hints_for_csv_and_headers(tmp_path):
         io.read_point_cloud(tmp_path / "h.txt")
 
 
+def test_text_from_windows_editors_and_other_encodings(tmp_path):
+    """A UTF-8 byte-order mark (Notepad) and a Latin-1 comment are not data: they used to read as 'field 1 is
+    not a number' and 'somewhere: inconsistent number of columns'."""
+    bom = "\ufeff".encode()
+    (tmp_path / "a.xyz").write_bytes(bom + b"1 2 3\r\n4 5 6\r\n")
+    (tmp_path / "a.pidx").write_bytes(bom + b"1\n")
+    (tmp_path / "b.pts").write_bytes(bom + b"2\n1 2 3\n4 5 6\n")
+    (tmp_path / "c.xyz").write_bytes(b"# scann\xe9 au Li\xe8ge\n1 2 3\n")
+    (tmp_path / "l.txt").write_bytes(bom + b"a\r\nb\r\n")
+    for name in ("a.xyz", "b.pts"):
+        np.testing.assert_array_equal(io.read_point_cloud(tmp_path / name)[0], [[1, 2, 3], [4, 5, 6]])
+    np.testing.assert_array_equal(io.read_point_cloud(tmp_path / "c.xyz")[0], [[1, 2, 3]])
+    assert io.read_pcpnet_shape(tmp_path, "a").pidx.tolist() == [1]
+    assert io.read_list(tmp_path / "l.txt") == ["a", "b"]
+
+
 def test_corrupt_files_name_the_problem(tmp_path):
     header = b"ply\nformat binary_little_endian 1.0\nelement vertex 1000000000000\nproperty float x\n" \
              b"property float y\nproperty float z\nend_header\n"
