@@ -355,7 +355,8 @@ def _read_ply_binary_element(f, el, endian, path):
             if p[1] == "list":
                 ct, it = np.dtype(endian + _PLY_TYPES[p[2]]), np.dtype(endian + _PLY_TYPES[p[3]])
                 n = int(np.frombuffer(_read_exact(f, ct.itemsize, end, path, el, i), ct)[0])
-                out[p[0]].append(np.frombuffer(_read_exact(f, it.itemsize * n, end, path, el, i), it).astype(np.int64))
+                items = np.frombuffer(_read_exact(f, it.itemsize * n, end, path, el, i), it)
+                out[p[0]].append(items.astype(np.int64 if it.kind in "iu" else np.float64))  # indices, or texcoords
             else:
                 t = np.dtype(endian + p[1])
                 out[p[0]].append(np.frombuffer(_read_exact(f, t.itemsize, end, path, el, i), t)[0])
@@ -394,7 +395,8 @@ def _read_ply_ascii_element(lines, start, el, path, header_lines):
             for p in props:
                 if p[1] == "list":
                     n = int(fields[pos])
-                    out[p[0]].append(np.array(fields[pos + 1:pos + 1 + n], dtype=np.int64))
+                    kind = np.int64 if _PLY_TYPES[p[3]][0] in "iu" else np.float64  # indices, or texcoords
+                    out[p[0]].append(np.array(fields[pos + 1:pos + 1 + n], dtype=kind))
                     pos += 1 + n
                 else:
                     out[p[0]].append(float(fields[pos]))

@@ -140,6 +140,24 @@ def test_ply_ascii_and_big_endian(tmp_path):
     assert m is None
 
 
+@pytest.mark.parametrize("binary", [False, True])
+def test_ply_float_lists(tmp_path, binary):
+    """MeshLab writes texture coordinates as a list of floats beside each face's vertex indices: the
+    ASCII reader refused the record ("malformed 'face' record"), the binary one truncated them to integers."""
+    header = ("ply\nformat {} 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+              "element face 1\nproperty list uchar int vertex_indices\nproperty list uchar float texcoord\n"
+              "end_header\n").format("binary_little_endian" if binary else "ascii").encode()
+    if binary:
+        body = np.eye(3, dtype="<f4").tobytes() + b"\x03" + np.arange(3, dtype="<i4").tobytes()
+        body += b"\x02" + np.array([0.25, 0.75], dtype="<f4").tobytes()
+    else:
+        body = b"1 0 0\n0 1 0\n0 0 1\n3 0 1 2 2 0.25 0.75\n"
+    (tmp_path / "t.ply").write_bytes(header + body)
+    face = io.read_ply(tmp_path / "t.ply")["face"]
+    assert face["vertex_indices"][0].tolist() == [0, 1, 2] and face["texcoord"][0].tolist() == [0.25, 0.75]
+    np.testing.assert_array_equal(io.read_point_cloud(tmp_path / "t.ply")[0], np.eye(3))
+
+
 def test_ply_errors(tmp_path):
     p, _ = _cloud(50)
     io.write_ply(tmp_path / "a.ply", p)
