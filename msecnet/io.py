@@ -177,8 +177,10 @@ def read_list(path):
 
 
 def write_list(path, names, overwrite=False):
-    """Write a list file with CRLF endings, as the official PCPNet lists have."""
-    write_text(path, "".join(f"{n}\r\n" for n in names), overwrite=overwrite)
+    """Write a list file with CRLF endings, as the official PCPNet lists have; UTF-8, as clouds may be named
+    after files like Bäume.off (`read_list` reads it back)."""
+    text = "".join(f"{n}\r\n" for n in names)
+    atomic_write(path, lambda f: f.write(text.encode("utf-8")), overwrite=overwrite)
 
 
 # ------------------------------------------------------------------------------------ PCPNet layout

@@ -80,6 +80,9 @@ def test_writers_refuse_to_overwrite(tmp_path):
 def test_lists_crlf(tmp_path):
     io.write_list(tmp_path / "l.txt", ["a100k", "b100k_noise_white_1.00e-02"])
     assert (tmp_path / "l.txt").read_bytes() == b"a100k\r\nb100k_noise_white_1.00e-02\r\n"
+    # a cloud named after its mesh file (`data sample Bäume.off`): UnicodeEncodeError once the clouds were written
+    io.write_list(tmp_path / "u.txt", ["Bäume"])
+    assert io.read_list(tmp_path / "u.txt") == ["Bäume"]
     (tmp_path / "m.txt").write_bytes(b"x\r\n\r\ny\n")
     assert io.read_list(tmp_path / "m.txt") == ["x", "y"]
     with pytest.raises(io.CloudFormatError, match="names no clouds"):
