@@ -290,6 +290,10 @@ def test_sample_adds_variants_to_the_mesh_list(tmp_path):
     assert main(args + ["--variants", "gradient"]) == 0
     assert main(args + ["--variants", "clean", "--overwrite"]) == 0
     assert io.read_list(os.path.join(out, "list", "ico.txt")) == ["ico", "ico_ddist_minmax"]
+    # a variant named twice is sampled once (it used to be written twice, then refused as existing)
+    twice = str(tmp_path / "twice")
+    assert main(["data", "sample", off, "-o", twice, "--points", "800", "--variants", "clean", "clean"]) == 0
+    assert io.read_list(os.path.join(twice, "list", "ico.txt")) == ["ico"]
 
 
 def test_sample_refuses_existing_clouds_before_writing_any(tmp_path, capsys):

@@ -508,7 +508,8 @@ def sample_user_mesh(mesh_path, out_dir, name=None, n_points=N_POINTS, n_eval=N_
         vertices = normalize_mesh(vertices)
     name = name or os.path.splitext(os.path.basename(mesh_path))[0]
     source = mesh_source(vertices, faces)
-    suffixes = list(VARIANTS) if variants is None else list(variants)
+    # a variant named twice (`--variants clean clean`) is sampled once, in the order first named
+    suffixes = list(VARIANTS) if variants is None else list(dict.fromkeys(variants))
     # refused before any cloud is sampled, not once the clouds before it were written
     for suffix in suffixes:
         if suffix not in VARIANTS:
