@@ -30,7 +30,9 @@ def main(argv=None):
     try:
         return args.func(args) or 0
     except (ValueError, FileNotFoundError, RuntimeError, OSError) as exc:
-        print(f"msecnet {args.command}: error: {exc}", file=sys.stderr)
+        # the full command, as argparse names it in its own errors: "msecnet data sample", not "msecnet data"
+        command = " ".join(filter(None, (args.command, getattr(args, "data_command", None))))
+        print(f"msecnet {command}: error: {exc}", file=sys.stderr)
         return 2
 
 
