@@ -26,7 +26,8 @@ def add_commands(subparsers):
     p = subparsers.add_parser(
         "reconstruct", help="Poisson surface reconstruction of an oriented cloud (needs msecnet[recon])",
         description="Screened Poisson reconstruction through Open3D (pip install msecnet[recon]).")
-    _cloud_arguments(p)
+    _cloud_arguments(p, k_help="neighbours per point in the orientation graph of --orient (default 10; "
+                               "unused without --orient)")
     p.add_argument("-o", "--output", required=True, help="mesh to write (.ply)")
     p.add_argument("--depth", type=int, default=9, help="octree depth (default 9, as in the MSECNet paper)")
     p.add_argument("--trim", type=float, default=0.0, metavar="Q",
@@ -46,18 +47,18 @@ def add_commands(subparsers):
     p.add_argument("--ground-truth", metavar="FILE", help="reference normals: draw the angle error against them")
     p.add_argument("--oriented-error", action="store_true", help="count sign flips as error (default: unoriented)")
     p.add_argument("--max-error", type=float, default=60.0, help="degrees at the top of the colour scale (default 60)")
-    p.add_argument("--mesh", action="store_true", help="INPUT is a triangle mesh")
+    p.add_argument("--mesh", action="store_true",
+                   help="INPUT is a triangle mesh (.ply; other formats are read through Open3D: msecnet[recon])")
     p.add_argument("--up", choices=("x", "y", "z"), default="y", help="axis drawn vertical (default y, as in PCPNet)")
     p.add_argument("--title", help="picture title")
     p.add_argument("--overwrite", action="store_true", help="replace OUTPUT if it exists")
     p.set_defaults(func=run_render)
 
 
-def _cloud_arguments(p):
+def _cloud_arguments(p, k_help="neighbours per point in the orientation graph (default 10)"):
     p.add_argument("input", help="cloud with normals (PLY with nx ny nz, .xyz with a sibling .normals, ...)")
     p.add_argument("--normals", metavar="FILE", help="normals for INPUT, one row per point, if INPUT has none")
-    p.add_argument("-k", "--k", type=positive_int, default=10,
-                   help="neighbours per point in the orientation graph (default 10)")
+    p.add_argument("-k", "--k", type=positive_int, default=10, help=k_help)
 
 
 def read_normals(path, num_points):
