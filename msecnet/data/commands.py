@@ -54,7 +54,7 @@ def add_commands(subparsers):
     d.add_argument("--url", default=pcpnet.PCPNET_URL, help="where pclouds.zip is served (default: the authors' site)")
     d.add_argument("--zip", default=None, help="unpack an already downloaded pclouds.zip instead")
     d.add_argument("--sha256", default=None, help="expected sha256 of the zip (checked when given)")
-    d.add_argument("--timeout", type=float, default=20.0, help="network timeout in seconds")
+    d.add_argument("--timeout", type=float, default=20.0, help="network timeout in seconds (default 20)")
     d.add_argument("--delete-zip", action="store_true", help="delete the downloaded zip after unpacking")
     d.set_defaults(func=run_download)
 
@@ -74,7 +74,7 @@ def add_commands(subparsers):
     f.set_defaults(func=run_fetch_meshes)
 
     s = sub.add_parser("sample", help="turn a mesh (.off/.obj/.ply) into clouds with the suite's recipe")
-    s.add_argument("mesh")
+    s.add_argument("mesh", help="the triangle mesh to sample (.off, .obj or .ply)")
     s.add_argument("-o", "--out", default=".", help="output folder (PCPNet layout)")
     s.add_argument("--name", default=None, help="cloud name (default: the mesh file's name)")
     s.add_argument("--points", type=positive_int, default=suite.N_POINTS, help="points per cloud (default 100000)")
