@@ -193,6 +193,17 @@ def test_meshes_keep_georeferenced_vertices(tmp_path):
     write_mesh(tmp_path / "small.ply", vertices.astype(np.float32), faces)
     assert b"property float x" in open(tmp_path / "small.ply", "rb").read(200)
 
+
+def test_off_meshes_need_no_open3d(tmp_path):
+    """`render --mesh ball.off` sent every non-PLY mesh to Open3D ("Poisson reconstruction needs
+    Open3D"), though msecnet.data.mesh reads OFF and OBJ itself."""
+    vertices, faces = _hull_mesh(200)
+    rows = [f"{x!r} {y!r} {z!r}" for x, y, z in vertices.tolist()] + [f"3 {a} {b} {c}" for a, b, c in faces]
+    (tmp_path / "ball.off").write_text(f"OFF\n{len(vertices)} {len(faces)} 0\n" + "\n".join(rows) + "\n")
+    back_vertices, back_faces = read_mesh(tmp_path / "ball.off")
+    np.testing.assert_array_equal(back_vertices, vertices)
+    np.testing.assert_array_equal(back_faces, faces)
+
 def test_vertex_clustering_bounds_the_face_count():
     vertices, faces = _hull_mesh(3000)
     small_vertices, small_faces = cluster_vertices(vertices, faces, max_faces=1000)

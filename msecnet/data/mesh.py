@@ -105,6 +105,7 @@ def read_ply_mesh(path):
 
 
 _READERS = {".off": read_off, ".obj": read_obj, ".ply": read_ply_mesh}
+MESH_EXTENSIONS = tuple(_READERS)  # what read_mesh reads itself
 
 
 def read_mesh(path):

@@ -7,7 +7,8 @@ import os
 
 import numpy as np
 
-from msecnet.io import CloudFormatError, _ply_vertex_arrays, atomic_write, coordinate_dtype, read_ply
+from msecnet.data import mesh as data_mesh
+from msecnet.io import CloudFormatError, atomic_write, coordinate_dtype
 
 from .orient import _as_numpy
 
@@ -76,27 +77,15 @@ def write_mesh(path, vertices, faces, overwrite=False):
 
 
 def read_mesh(path):
-    """Read a triangle mesh: returns (vertices (v, 3) float64, faces (f, 3) int64). PLY is read by
-    msecnet.io; other formats (OBJ, OFF, STL...) through Open3D."""
+    """Read a triangle mesh: returns (vertices (v, 3) float64, faces (f, 3) int64). OFF, OBJ and PLY
+    are read by msecnet.data.mesh (polygons fan-triangulated); other formats (STL...) through Open3D."""
     path = os.fspath(path)
+    if os.path.splitext(path)[1].lower() in data_mesh.MESH_EXTENSIONS:
+        return data_mesh.read_mesh(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path}: no such file")
-    if path.lower().endswith(".ply"):
-        data = read_ply(path)
-        vertices, _ = _ply_vertex_arrays(path, data)
-        lists = data.get("face", {}).get("vertex_indices", data.get("face", {}).get("vertex_index", []))
-        try:
-            faces = np.asarray(lists, dtype=np.int64).reshape(-1, 3) if len(lists) else np.zeros((0, 3), np.int64)
-        except ValueError:  # ragged lists: polygons with other than 3 corners
-            faces = None
-        if faces is None or (len(lists) and np.asarray(lists[0]).size != 3):
-            raise CloudFormatError(f"{path}: only triangle meshes are supported (found polygons)")
-    else:
-        o3d = open3d_module()
-        mesh = o3d.io.read_triangle_mesh(path)
-        vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.triangles, dtype=np.int64)
+    mesh = open3d_module().io.read_triangle_mesh(path)
+    vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.triangles, dtype=np.int64)
     if len(faces) == 0:
         raise CloudFormatError(f"{path} holds no triangles (unreadable, or a point cloud rather than a mesh)")
-    if faces.min() < 0 or faces.max() >= len(vertices):
-        raise CloudFormatError(f"{path}: faces refer to vertices outside [0, {len(vertices) - 1}]")
     return vertices, faces
