@@ -260,4 +260,4 @@ def test_classical_methods_on_a_missing_gpu_say_so(protocol_dir, monkeypatch, ca
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     root, _ = protocol_dir
     assert main(["evaluate", root, "--method", "pca", "--device", "cuda", "--list", "testset_no_noise"]) == 2
-    assert "this torch has no usable CUDA device; use --device cpu" in capsys.readouterr().err
+    assert "this torch has no usable CUDA device; use the CPU (--device cpu" in capsys.readouterr().err

@@ -331,7 +331,7 @@ def test_weights_on_a_missing_gpu_are_refused_clearly(weights_file, monkeypatch)
     from msecnet.pretrained import load_pretrained, load_weights
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # as on a CPU-only torch
     for load in (lambda: load_weights(weights_file, device="cuda"), lambda: load_pretrained(device="cuda")):
-        with pytest.raises(RuntimeError, match="no usable CUDA device; use --device cpu"):
+        with pytest.raises(RuntimeError, match="no usable CUDA device; use the CPU \\(--device cpu"):
             load()
 
 

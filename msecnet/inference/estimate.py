@@ -327,7 +327,7 @@ def _resolve_device(device, model, points):
     if device.type == "meta":  # checked before the model moves: Module.to would drop its weights in place
         raise ValueError("device 'meta' holds no values; use cpu or cuda")
     if device.type == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError("device 'cuda' was asked for but this torch has no usable CUDA device; use --device cpu")
+        raise RuntimeError("device 'cuda' was asked for but this torch has no usable CUDA device; use the CPU (--device cpu, or device=\"cpu\" in Python)")
     if device.type == "cuda" and device.index is None:  # "cuda" = the current device, as tensors name it
         device = torch.device("cuda", torch.cuda.current_device())
     return device
