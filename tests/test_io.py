@@ -409,3 +409,6 @@ def test_download_integrity_and_offline(tmp_path, zip_server):
     with pytest.raises(pcpnet.DownloadError, match="geometry.cs.ucl.ac.uk"):
         pcpnet.download_pcpnet(str(tmp_path / "f"), url=f"http://127.0.0.1:{port}/pclouds.zip", timeout=2,
                                show_progress=False)
+    with pytest.raises(FileNotFoundError, match="no such file"):
+        pcpnet.download_pcpnet(str(tmp_path / "g"), zip_path=str(tmp_path / "none.zip"))
+    assert not (tmp_path / "f").exists() and not (tmp_path / "g").exists()  # failures leave no empty folder

@@ -131,13 +131,19 @@ def unpack(zip_path, data_dir):
 def download_pcpnet(data_dir, url=PCPNET_URL, zip_path=None, sha256=None, keep_zip=True, timeout=20.0,
                     show_progress=True):
     """Fetch (or take `zip_path`), check and unpack the official PCPNet clouds into data_dir."""
+    if zip_path is not None and not os.path.isfile(zip_path):
+        raise FileNotFoundError(f"{zip_path}: no such file")
+    created = not os.path.isdir(data_dir)
     os.makedirs(data_dir, exist_ok=True)
     if zip_path is None:
         zip_path = os.path.join(data_dir, "pclouds.zip")
         if not os.path.isfile(zip_path):
-            download(url, zip_path, timeout=timeout, show_progress=show_progress)
-    elif not os.path.isfile(zip_path):
-        raise FileNotFoundError(f"{zip_path}: no such file")
+            try:
+                download(url, zip_path, timeout=timeout, show_progress=show_progress)
+            except BaseException:  # a failed fetch leaves no empty folder behind
+                if created and not os.listdir(data_dir):
+                    os.rmdir(data_dir)
+                raise
     check_zip(zip_path, sha256)
     names = unpack(zip_path, data_dir)
     if not keep_zip and os.path.dirname(os.path.abspath(zip_path)) == os.path.abspath(data_dir):
