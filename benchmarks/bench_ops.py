@@ -5,7 +5,8 @@ vs the pure-PyTorch reference vs the best installed peer library, side by side i
 
 Ops whose kernel is not registered in this build show "n/a". References that would take minutes are
 run on a slice and extrapolated linearly (the row says so). Peers are optional imports: fpsample,
-pykdtree, scipy cKDTree, Open3D (CPU); torch-cluster, PyTorch3D (CUDA).
+pykdtree, scipy cKDTree, Open3D (CPU); torch-cluster, PyTorch3D (CUDA). A peer is timed only once its
+picks match ours (the row names a peer that differs or fails).
 """
 import argparse
 import json
@@ -38,51 +39,79 @@ def registered(op, device):
 
 
 def peer_fns(device):
-    """name -> {task: fn(args) -> None} for the peers importable here."""
+    """name -> {task: (fn(args), picks(out, args))} for the peers importable here: picks gives the
+    indices (FPS samples, kNN neighbours; local to each cloud) that the row checks before timing fn."""
     peers = {}
+    stacked = lambda out, *args: np.stack(out)
+    result = lambda out, *args: out
     if device.type == "cpu":
         try:
             import fpsample
             peers["fpsample"] = {
-                "fps_batch": lambda p, m: [fpsample.bucket_fps_kdline_sampling(c, m, 3, start_idx=0) for c in p],
-                "fps_cloud": lambda p, m: fpsample.bucket_fps_kdline_sampling(p, m, 7, start_idx=0)}
+                "fps_batch": (lambda p, m: [fpsample.bucket_fps_kdline_sampling(c, m, 3, start_idx=0) for c in p],
+                              stacked),
+                "fps_cloud": (lambda p, m: fpsample.bucket_fps_kdline_sampling(p, m, 7, start_idx=0), result)}
         except ImportError:
             pass
         try:
             from pykdtree.kdtree import KDTree
-            peers["pykdtree"] = {"knn": lambda ref, q, k: KDTree(ref).query(q, k=k)}
+            peers["pykdtree"] = {"knn": (lambda ref, q, k: KDTree(ref).query(q, k=k), lambda out, *args: out[1])}
         except ImportError:
             pass
         try:
             from scipy.spatial import cKDTree
-            peers["scipy cKDTree"] = {"knn": lambda ref, q, k: cKDTree(ref).query(q, k=k, workers=-1)}
+            peers["scipy cKDTree"] = {"knn": (lambda ref, q, k: cKDTree(ref).query(q, k=k, workers=-1),
+                                              lambda out, *args: out[1])}
         except ImportError:
             pass
         try:
             import open3d as o3d
             pcd = lambda a: o3d.geometry.PointCloud(o3d.utility.Vector3dVector(a.astype(np.float64)))
-            peers["Open3D"] = {"fps_cloud": lambda p, m: pcd(p).farthest_point_down_sample(m)}
+            peers["Open3D"] = {"fps_cloud": (lambda p, m: pcd(p).farthest_point_down_sample(m), _rows_of_points)}
         except ImportError:
             pass
     else:
         try:
             import torch_cluster
+            # flat indices over the batch, the neighbours' (row 1 of the assignment) grouped by query
+            local = lambda flat, count, size: flat.view(count, -1) - torch.arange(count, device=flat.device)[:, None] * size
             peers["torch-cluster"] = {
-                "fps_batch_t": lambda p, m: torch_cluster.fps(
+                "fps_batch_t": (lambda p, m: torch_cluster.fps(
                     p.reshape(-1, 3), torch.arange(p.shape[0], device=p.device).repeat_interleave(p.shape[1]),
-                    m / p.shape[1], random_start=False),
-                "knn_t": lambda ref, q, k: torch_cluster.knn(ref.reshape(-1, 3), q.reshape(-1, 3), k,
-                                                             torch.arange(ref.shape[0], device=ref.device).repeat_interleave(ref.shape[1]),
-                                                             torch.arange(q.shape[0], device=q.device).repeat_interleave(q.shape[1]))}
+                    m / p.shape[1], random_start=False), lambda out, p, m: local(out, p.shape[0], p.shape[1])),
+                "knn_t": (lambda ref, q, k: torch_cluster.knn(ref.reshape(-1, 3), q.reshape(-1, 3), k,
+                                                              torch.arange(ref.shape[0], device=ref.device).repeat_interleave(ref.shape[1]),
+                                                              torch.arange(q.shape[0], device=q.device).repeat_interleave(q.shape[1])),
+                          lambda out, ref, q, k: local(out[1], q.shape[0], ref.shape[1]).view(*q.shape[:2], k))}
         except ImportError:
             pass
         try:
             from pytorch3d.ops import knn_points, sample_farthest_points
-            peers["PyTorch3D"] = {"fps_batch_t": lambda p, m: sample_farthest_points(p, K=m),
-                                  "knn_t": lambda ref, q, k: knn_points(q, ref, K=k)}
+            peers["PyTorch3D"] = {"fps_batch_t": (lambda p, m: sample_farthest_points(p, K=m), lambda out, *args: out[1]),
+                                  "knn_t": (lambda ref, q, k: knn_points(q, ref, K=k), lambda out, *args: out.idx)}
         except ImportError:
             pass
     return peers
+
+
+def _rows_of_points(out, p, m):
+    """The rows of `p` that Open3D's sampled cloud holds (it returns points, not indices)."""
+    where = {row.tobytes(): i for i, row in enumerate(p.astype(np.float64))}
+    return np.array([where[row.tobytes()] for row in np.asarray(out.points)])
+
+
+AGREEMENT = 0.999  # share of ours' picks a peer must give to be timed: a near-tie may swap one
+
+
+def agreement(ours, peer):
+    """Share of ours' picks (B, m) that the peer's picks hold in the same row, as sets (a near-tie may
+    order them apart)."""
+    ours = np.asarray(ours, dtype=np.int64).reshape(-1, ours.shape[-1])
+    peer = np.asarray(peer, dtype=np.int64).reshape(-1, np.shape(peer)[-1])
+    if ours.shape != peer.shape:
+        return 0.0
+    keys = lambda a: (a + np.arange(len(a))[:, None] * (max(ours.max(), peer.max()) + 1)).ravel()
+    return len(np.intersect1d(keys(ours), keys(peer))) / ours.size
 
 
 class Bench:
@@ -92,12 +121,13 @@ class Bench:
         self.rows = []
         self.peers = peer_fns(device)
 
-    def time(self, fn, scale=1.0):
+    def time(self, fn, scale=1.0, warmup=1):
         budget = 1.0 if self.quick else 5.0
-        return time_call(fn, self.device, repeats=self.repeats, warmup=1, budget_s=budget) * scale
+        return time_call(fn, self.device, repeats=self.repeats, warmup=warmup, budget_s=budget) * scale
 
-    def row(self, name, op, ours, reference, ref_note="", peer_task=None, peer_args=()):
-        """ours/reference: callables (reference may be (fn, scale) when run on a slice)."""
+    def row(self, name, op, ours, reference, ref_note="", peer_task=None, peer_args=(), expected=None):
+        """ours/reference: callables (reference may be (fn, scale) when run on a slice). expected(picks):
+        our indices that a peer's picks must match before the peer is timed."""
         entry = {"name": name, "ours_s": None, "reference_s": None, "reference_note": ref_note,
                  "peer": None, "peer_s": None}
         try:
@@ -109,12 +139,33 @@ class Bench:
         with ops.use_backend("reference"):
             entry["reference_s"] = self.time(fn, scale)
         for peer, tasks in self.peers.items():
-            if peer_task in tasks:
-                t = self.time(lambda: tasks[peer_task](*peer_args))
+            if peer_task in tasks and entry["ours_s"] is not None:  # nothing of ours to check it against
+                run, picks = tasks[peer_task]
+                try:  # the check's run is the peer's warm-up
+                    got = _numpy(picks(run(*peer_args), *peer_args))
+                    share = agreement(_numpy(expected(got)), got)
+                except Exception as exc:  # e.g. torch-cluster's CUDA kNN takes k <= 100 only
+                    entry.setdefault("peers_not_timed", {})[peer] = str(exc).splitlines()[0][:120]
+                    continue
+                if share < AGREEMENT:
+                    entry.setdefault("peers_not_timed", {})[peer] = f"differs from ours: {share:.1%} of the picks shared"
+                    continue
+                t = self.time(lambda: run(*peer_args), warmup=0)
                 if entry["peer_s"] is None or t < entry["peer_s"]:
                     entry["peer"], entry["peer_s"] = peer, t
         self.rows.append(entry)
         print(format_row(entry), flush=True)
+
+
+def _numpy(x):
+    return x.cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+
+
+def fps_from(points, picks):
+    """Our FPS of each cloud of `points` (B, N, 3) from the peer's first pick in it: a peer may start
+    elsewhere than asked (fpsample 1.0.2's bucket samplers do), an FPS of the same cost."""
+    picks = picks.reshape(len(points), -1)
+    return torch.cat([ops.fps_dense(c[None], picks.shape[1], start=int(s)) for c, s in zip(points, picks[:, 0])])
 
 
 def fmt_t(t):
@@ -131,6 +182,7 @@ HEADER = f"{'op':44s} {'ours':>12s} {'reference':>12s} {'ref/ours':>8s}  {'best 
 def format_row(e):
     note = f"  [{e['reference_note']}]" if e["reference_note"] else ""
     err = f"  [ours failed: {e['ours_error']}]" if "ours_error" in e else ""
+    err += "".join(f"  [{peer} not timed: {why}]" for peer, why in e.get("peers_not_timed", {}).items())
     return (f"{e['name']:44s} {fmt_t(e['ours_s']):>12s} {fmt_t(e['reference_s']):>12s} "
             f"{fmt_ratio(e['reference_s'], e['ours_s']):>8s}  {e['peer'] or '-':>13s} {fmt_t(e['peer_s']):>12s} "
             f"{fmt_ratio(e['peer_s'], e['ours_s']):>9s}{note}{err}")
@@ -162,11 +214,11 @@ def model_rows(b, device):
     b.row(f"fps {B}x{N}->{N // 2}", "fps", lambda: ops.fps_dense(pts, N // 2),
           (lambda: ops.fps_dense(pts[:sub], N // 2), B / sub), f"{sub} patches x{B // sub}",
           "fps_batch" if device.type == "cpu" else "fps_batch_t",
-          (pts_np, N // 2) if device.type == "cpu" else (pts, N // 2))
+          (pts_np, N // 2) if device.type == "cpu" else (pts, N // 2), lambda picks: fps_from(pts, picks))
     for k in (16, 9, 3):
         b.row(f"knn {B}x{N} k={k}", "knn", lambda k=k: ops.knn_dense(pts, pts, k), lambda k=k: ops.knn_dense(pts, pts, k),
               peer_task="knn" if device.type == "cpu" else "knn_t",
-              peer_args=_knn_peer_args(pts, k, device))
+              peer_args=_knn_peer_args(pts, k, device), expected=lambda picks, k=k: ops.knn_dense(pts, pts, k)[0])
     coarse = pts[:, : N // 2].contiguous()
     feat = torch.randn(B, N // 2, 256, device=device, requires_grad=True)
     interp = lambda: ops.three_nn_interpolate(pts, coarse, feat)
@@ -219,13 +271,14 @@ def cloud_rows(b, device, quick):
     b.row(f"fps one cloud {n}->{m}", "fps",
           lambda: ops.fps(cloud, one, torch.tensor([m], dtype=torch.int32, device=device), total_samples=m),
           (lambda: ops.fps(cloud, one, torch.tensor([ref_m], dtype=torch.int32, device=device)), m / ref_m),
-          f"{ref_m} samples x{m // ref_m}", "fps_cloud", (cloud_np, m))
+          f"{ref_m} samples x{m // ref_m}", "fps_cloud", (cloud_np, m), lambda picks: fps_from(cloud[None], picks))
     ref_q = 512 if quick else 2048
     qoff = torch.tensor([ref_q], dtype=torch.int32, device=device)
     b.row(f"knn one cloud {n} k=16", "knn", lambda: ops.knn(cloud, one, cloud, one, 16),
           (lambda: ops.knn(cloud[:ref_q], qoff, cloud, one, 16), n / ref_q), f"{ref_q} queries x{n // ref_q}",
           "knn" if device.type == "cpu" else "knn_t",
-          (cloud_np, cloud_np, 16) if device.type == "cpu" else (cloud[None], cloud[None], 16))
+          (cloud_np, cloud_np, 16) if device.type == "cpu" else (cloud[None], cloud[None], 16),
+          lambda picks: ops.knn(cloud, one, cloud, one, 16)[0])
     q = cloud[:400].contiguous()
     q_off = torch.tensor([400], dtype=torch.int32, device=device)
     ref_q = 50 if quick else 100
@@ -233,7 +286,8 @@ def cloud_rows(b, device, quick):
           (lambda: ops.knn(q[:ref_q], torch.tensor([ref_q], dtype=torch.int32, device=device), cloud, one, 700),
            400 / ref_q), f"{ref_q} queries x{400 // ref_q}",
           "knn" if device.type == "cpu" else "knn_t",
-          (cloud_np, cloud_np[:400], 700) if device.type == "cpu" else (cloud[None], q[None], 700))
+          (cloud_np, cloud_np[:400], 700) if device.type == "cpu" else (cloud[None], q[None], 700),
+          lambda picks: ops.knn(q, q_off, cloud, one, 700)[0])
 
 
 def skewed_fps_rows(b, device):
@@ -269,9 +323,11 @@ def wrap_per_patch(peers):
     """Lets the CPU kNN peers take a _PerPatch batch (a loop of one tree per patch)."""
     for tasks in peers.values():
         if "knn" in tasks:
-            single = tasks["knn"]
-            tasks["knn"] = lambda ref, q, k, single=single: (
-                [single(p, p, k) for p in ref.arr] if isinstance(ref, _PerPatch) else single(ref, q, k))
+            single, picks = tasks["knn"]
+            tasks["knn"] = (lambda ref, q, k, single=single: (
+                [single(p, p, k) for p in ref.arr] if isinstance(ref, _PerPatch) else single(ref, q, k)),
+                lambda out, *args, picks=picks: (np.stack([picks(o) for o in out]) if isinstance(out, list)
+                                                 else picks(out)))
 
 
 def machine_info(device):
