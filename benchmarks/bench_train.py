@@ -78,7 +78,9 @@ def bench_one(data, d_fused, precision, backend, args, device, compiled=False):
     forward = torch.compile(model) if compiled else model
     label = variant_label(backend, compiled)
     optimizer = torch.optim.AdamW(model.parameters(), lr=2e-3, weight_decay=1e-4, fused=device.type == "cuda")
-    sampler = EpochSampler(data.num_points, args.batch_size * (args.warmup + 2 * args.iters + 1), args.batch_size, seed=0,
+    # one epoch for every call below (profile 4, compile 1, warm-up, timed, back to back, data 1 + iters): a
+    # new epoch's draw (a randperm of all the points) inside the back-to-back mean would be a step's cost
+    sampler = EpochSampler(data.num_points, args.batch_size * (args.warmup + 3 * args.iters + 6), args.batch_size, seed=0,
                            device=device)
 
     def patches():
