@@ -248,7 +248,7 @@ def main(argv=None):
             points, model=model, device=device, precision=precisions[0], progress=False, batch_size=args.batch_size,
             cover_candidates=counts))
         results["cover_end_to_end_config"] = {"d_fused": args.d_fused[-1], "precision": precisions[0]}
-    if not args.no_accuracy and len(precisions) > 1:
+    if not args.no_accuracy and set(precisions) - {"fp32"}:  # fp32 is the reference, timed or not
         model, label = load_accuracy_model(args.weights, args.accuracy_d_fused, device)
         with ops.use_backend(backends[0]):
             results["accuracy"] = {"model": label, "data": "PCPNet-like suite, analytic test shapes (not PCPNet)",
