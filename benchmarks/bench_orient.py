@@ -61,11 +61,14 @@ def bench_million(num_points, k, seed):
     query = torch.from_numpy(points.astype(np.float32))
     offsets = torch.tensor([num_points], dtype=torch.int32)
     (idx, _), t_ours = timed(lambda: knn(query, offsets, query, offsets, k + 1))
-    _, t_scipy = timed(lambda: cKDTree(points.astype(np.float32)).query(points.astype(np.float32), k + 1, workers=-1))
+    (_, scipy_idx), t_scipy = timed(lambda: cKDTree(points.astype(np.float32)).query(points.astype(np.float32), k + 1,
+                                                                                       workers=-1))
+    same = float(np.mean(np.sort(idx.numpy(), 1) == np.sort(scipy_idx, 1)))  # the same work, or the times mean nothing
     oriented, t_orient = timed(lambda: orient_normals(points, flipped, neighbors=idx.numpy()))
     _, t_total = timed(lambda: orient_normals(points, flipped, k=k))
     print(f"{num_points:,} points, k = {k}, {torch.get_num_threads()} threads")
-    print(f"  kNN msecnet.ops.knn {t_ours:6.2f} s | scipy cKDTree {t_scipy:6.2f} s | ratio {t_scipy / t_ours:.2f}x")
+    print(f"  kNN msecnet.ops.knn {t_ours:6.2f} s | scipy cKDTree {t_scipy:6.2f} s | scipy/ours {t_scipy / t_ours:.2f}x "
+          f"| same neighbours {same:.4%}")
     print(f"  orientation without kNN {t_orient:6.2f} s; orient_normals end to end {t_total:6.2f} s")
     print(f"  agreement with the exact outward normals: {agreement(oriented, truth):.4%}")
 
@@ -73,7 +76,11 @@ def bench_million(num_points, k, seed):
 def bench_shapes(data, k, predictions, seed):
     print(f"agreement with the official outward normals (genuine PCPNet files), k = {k}")
     for name in SHAPES:
-        shape = read_pcpnet_shape(data, name, use_cache=False, fields=("normals",))
+        try:
+            shape = read_pcpnet_shape(data, name, use_cache=False, fields=("normals",))
+        except FileNotFoundError as exc:  # a folder with only some of the shapes still scores those
+            print(f"  {name}: skipped ({exc})")
+            continue
         points, truth = shape.points.astype(np.float64), shape.normals.astype(np.float64)
         starts = {
             "official + random flips": truth * np.random.default_rng(seed).choice([-1.0, 1.0], len(truth))[:, None],
