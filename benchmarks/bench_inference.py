@@ -268,7 +268,7 @@ def print_table(results):
     io_times = results["file_io"]
     read = f"{io_times['read_s'] * 1e3:.1f} ms" if io_times["read_s"] is not None else "n/a (generated)"
     print(f"file I/O (not in end to end): read {read}, write binary PLY {io_times['write_ply_s'] * 1e3:.1f} ms\n")
-    print("| d_fused | precision | backend | end to end ms | cover | patches | forward | merge | vs reference |")
+    print("| d_fused | precision | backend | end to end ms | cover | patches | forward | merge | reference/ours |")
     print("|---|---|---|---|---|---|---|---|---|")
     for r in results["runs"]:
         ref = reference.get((r["d_fused"], r["precision"]))
