@@ -402,8 +402,7 @@ def make_suite(out_dir, meshes_dir=None, cache_dir=None, n_points=N_POINTS, n_ev
     os.makedirs(out_dir, exist_ok=True)
     jobs_todo = []
     for name, shape, suffix, split in clouds:
-        files = [io.pcpnet_file(out_dir, name, f) for f in ("points", "normals", "pidx")]
-        if overwrite or not all(os.path.isfile(f) for f in files):
+        if overwrite or not _complete(out_dir, name):
             mesh = meshes.get(_base_shape(shape))
             # a cloud half-written by an interrupted run is our own output: replace it
             jobs_todo.append((name, shape, suffix, out_dir, mesh and mesh["path"], n_points, n_eval, True))
@@ -439,6 +438,15 @@ def make_suite(out_dir, meshes_dir=None, cache_dir=None, n_points=N_POINTS, n_ev
     return manifest
 
 
+def _cloud_files(out_dir, name):
+    """The files of a suite cloud (PCPNet layout; the suite writes no .curv)."""
+    return [io.pcpnet_file(out_dir, name, f) for f in ("points", "normals", "pidx")]
+
+
+def _complete(out_dir, name):
+    return all(os.path.isfile(f) for f in _cloud_files(out_dir, name))
+
+
 def _recorded(out_dir, planned, now):
     """({cloud: entry}, {shape: mesh}) of the suite.json an earlier call wrote in out_dir, for the planned
     clouds that this call did not make and whose files are all still there."""
@@ -449,7 +457,7 @@ def _recorded(out_dir, planned, now):
         return {}, {}
     entries = {name: entry for name, entry in earlier.get("clouds", {}).items()
                if name in planned and name not in now
-               and all(os.path.isfile(io.pcpnet_file(out_dir, name, f)) for f in ("points", "normals", "pidx"))}
+               and _complete(out_dir, name)}
     shapes = {entry["shape"] for entry in entries.values()}
     return entries, {shape: mesh for shape, mesh in earlier.get("meshes", {}).items() if shape in shapes}
 
@@ -469,7 +477,7 @@ def _manifest(out_dir, clouds, lists, meshes, n_points, n_eval):
     entries = {}
     for name, shape, suffix, split in clouds:
         files = {os.path.basename(p): file_sha256(p)
-                 for p in (io.pcpnet_file(out_dir, name, f) for f in ("points", "normals", "pidx"))}
+                 for p in _cloud_files(out_dir, name)}
         entries[name] = {"shape": _base_shape(shape), "variant": VARIANTS[suffix][0] + (
             f" {VARIANTS[suffix][1]:g}" if VARIANTS[suffix][1] else ""), "split": split,
             "seed": cloud_seed(name), "source": meshes[_base_shape(shape)]["file"] if _base_shape(shape) in meshes
