@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from . import ops
-from .inference.estimate import array_tensor, normalised
+from .inference.estimate import array_tensor, check_real, normalised
 from .ops import _checks
 
 METHODS = ("pca", "jet")
@@ -29,8 +29,7 @@ def _as_points(points, device):
         points = array_tensor(points)
     if not isinstance(points, torch.Tensor):
         raise TypeError(f"points must be a torch.Tensor or numpy array, got {type(points).__name__}")
-    if points.is_complex() or points.dtype == torch.bool:
-        raise TypeError(f"points must hold real coordinates, got dtype {points.dtype}")
+    check_real(points)
     if points.dim() != 2 or points.shape[1] != 3:
         raise ValueError(f"points must have shape (n, 3), got {tuple(points.shape)}")
     if not points.is_floating_point():

@@ -234,6 +234,12 @@ def array_tensor(array, dtype=None):
     return torch.from_numpy(array if array.flags.writeable else array.copy())
 
 
+def check_real(points):
+    """Boolean and complex tensors would pass for coordinates after a cast (a lattice of 0s and 1s)."""
+    if points.is_complex() or points.dtype == torch.bool:
+        raise TypeError(f"points must hold real coordinates, got dtype {points.dtype}")
+
+
 def _distinct_median(xyz):
     """(3,) the lower median of each column's distinct values, on the device without a host sync."""
     values = torch.sort(xyz, dim=0).values
@@ -270,8 +276,7 @@ def distinct_points(xyz):
 def _as_tensor(points):
     """(float tensor on the caller's device, function turning float32 normals into the caller's type)."""
     if isinstance(points, torch.Tensor):
-        if points.is_complex() or points.dtype == torch.bool:
-            raise TypeError(f"points must hold real coordinates, got dtype {points.dtype}")
+        check_real(points)
         if points.is_meta:
             raise ValueError("points are on the 'meta' device, which holds no values; give a cpu or cuda tensor")
         out_dtype = points.dtype if points.is_floating_point() else torch.float32
