@@ -416,7 +416,8 @@ def test_merge_mean_and_seed_change_the_result_but_not_the_contract(numpy_normal
     assert not np.allclose(np.abs(normals), np.abs(numpy_normals), atol=1e-3)
 
 
-@pytest.mark.parametrize("scale, shift", [(2.0 ** 40, 0.0), (1e20, 0.0), (1e-30, 0.0), (3.7, 5e6), (1.0, -4e5)])
+@pytest.mark.parametrize("scale, shift", [(2.0 ** 40, 0.0), (1e20, 0.0), (1e-30, 0.0), (3.7, 5e6), (1.0, -4e5),
+                                         (1.5e308, 0.0)])
 def test_normals_do_not_depend_on_the_clouds_position_or_scale(numpy_normals, model, cloud, scale, shift):
     """Squared distances of a cloud 1e20 wide overflow float32 and those of one 1e-30 wide underflow:
     every distance ties and the cover needs a patch per point. estimate_normals works on the centred

@@ -220,10 +220,11 @@ def normalised(points, device, dtype=torch.float32):
     so that adding copies of existing points changes no bits. A power of two changes no rounding."""
     xyz = (points if isinstance(points, torch.Tensor) else array_tensor(points)).to(device=device, dtype=torch.float64)
     centre = _distinct_median(xyz)
-    half_side = torch.maximum(xyz.amax(0) - centre, centre - xyz.amin(0)).max()
-    # frexp(0) = (0, 0): coincident points stay as they are; -1000 keeps 2**-exponent a float64
-    exponent = max(int(torch.frexp(half_side).exponent), -1000)
-    return ((xyz - centre) * 2.0 ** -exponent).to(dtype)
+    # halves, and the scale before the shift: reaches near the float64 limit (+-1.5e308) do not overflow
+    half_reach = torch.maximum(xyz.amax(0) / 2 - centre / 2, centre / 2 - xyz.amin(0) / 2).max()
+    # +1 for the halving; -1000 keeps 2**-exponent a float64 (coincident points all become 0 anyway)
+    scale = 2.0 ** -max(int(torch.frexp(half_reach).exponent) + 1, -1000)
+    return (xyz * scale - centre * scale).to(dtype)
 
 
 def array_tensor(array, dtype=None):
