@@ -99,8 +99,3 @@ def load_pretrained(name=None, device="cpu"):
     """The shipped model `name` (default: the best shipped one), in eval mode on `device`."""
     return load_weights(_shipped_path(name), device=device)
 
-
-def shipped_sha256(name=None):
-    """sha256 of the shipped weights file `name` (default: the best shipped one), from its card."""
-    with open(os.path.splitext(_shipped_path(name))[0] + ".json") as f:
-        return json.load(f)["sha256"]

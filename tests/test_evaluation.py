@@ -150,6 +150,12 @@ def test_the_kept_scores_are_stamped_with_the_weights():
     assert stamp != evaluation._setting("msecnet", None, "cpu", False, {"model": model.to(torch.bfloat16)})
 
 
+def test_the_default_weights_and_the_same_weights_by_name_share_a_stamp():
+    from msecnet.pretrained import DEFAULT_NAME, load_pretrained
+    default = evaluation._setting("msecnet", None, "cpu", False, {})
+    assert default == evaluation._setting("msecnet", None, "cpu", False, {"model": load_pretrained(DEFAULT_NAME)})
+
+
 def test_evaluate_command_resume_and_progress_lines(protocol_dir, tmp_path, capsys):
     root, names = protocol_dir
     args = ["evaluate", root, "--method", "pca", "--k", "12", "--list", "testset_no_noise", "--no-figures",

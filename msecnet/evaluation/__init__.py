@@ -100,13 +100,16 @@ def load_cloud(data_dir, name):
 # ------------------------------------------------------------------- scores kept for a resume
 def _setting(method, k, device, full_cloud, model_kwargs):
     """A digest of everything that decides a cloud's score besides the cloud: the package version,
-    the method and its options, the device type, and the network's weights (the shipped default's
-    sha256 when none is given)."""
+    the method and its options, the device type, and the network's weights (their tensors, so the
+    shipped default, the same weights by name and an exported copy of them share a stamp)."""
     import torch
 
     from .. import __version__
     digest = hashlib.sha256(repr((__version__, method, k, torch.device(device).type if device else None,
                                   full_cloud)).encode())
+    if method == "msecnet" and "model" not in model_kwargs:
+        from ..pretrained import load_pretrained
+        model_kwargs = dict(model_kwargs, model=load_pretrained())
     for key, value in sorted(model_kwargs.items()):
         if isinstance(value, torch.nn.Module):
             for tensor_name, tensor in value.state_dict().items():
@@ -114,9 +117,6 @@ def _setting(method, k, device, full_cloud, model_kwargs):
                 digest.update(tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
         else:
             digest.update(repr((key, value)).encode())
-    if method == "msecnet" and "model" not in model_kwargs:
-        from ..pretrained import shipped_sha256
-        digest.update(shipped_sha256().encode())
     return digest.hexdigest()
 
 
