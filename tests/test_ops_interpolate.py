@@ -81,6 +81,21 @@ def test_inverse_distance_weights():
     assert torch.equal(mops.inverse_distance_weights(torch.full((1, 3), float("inf"))), torch.zeros(1, 3))
 
 
+def test_coordinate_gradients_are_finite_where_a_query_sits_on_a_reference_point(device, seed):
+    """A dense point that was also sampled (distance 0) gave NaN coordinate gradients through sqrt."""
+    ref = torch.rand(2, 9, 3, device=device)
+    query = torch.cat([ref[:, :4], torch.rand(2, 13, 3, device=device)], 1)
+    feat = torch.randn(2, 9, 5, device=device)
+    grads = []
+    for backend in ("native", "reference"):
+        with mops.use_backend(backend):
+            q, r = query.clone().requires_grad_(), ref.clone().requires_grad_()
+            grads.append(torch.autograd.grad(mops.three_nn_interpolate(q, r, feat).square().sum(), (q, r)))
+    for got, want in zip(*grads):
+        assert torch.isfinite(got).all()
+        torch.testing.assert_close(got, want)
+
+
 def test_queries_of_an_empty_segment_get_zeros_on_both_backends(device):
     query, ref, feat = torch.rand(4, 3, device=device), torch.rand(3, 3, device=device), torch.rand(3, 2, device=device)
     qoff, roff = (torch.tensor(o, dtype=torch.int32, device=device) for o in ([2, 4], [3, 3]))

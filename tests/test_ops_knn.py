@@ -245,6 +245,37 @@ def test_cuda_uses_current_stream_and_device(seed):
         assert got.device == torch.device("cuda:1") and torch.equal(got.cpu(), want)
 
 
+def test_distances_are_differentiable_like_the_reference(device, seed):
+    """Gradients of dist2 with respect to query and ref (float64 gradcheck on the CPU; on CUDA, which
+    has no float64 kNN, float32 against the reference's autograd), segments shorter than k included."""
+    dtype = torch.float64 if device == "cpu" else torch.float32
+    sizes, k = [0, 3, 40, 17], 5
+    ref, off = packed_cloud(sizes, device, dtype)
+    ref[20:23] = ref[4:7]  # duplicates: ties
+    query, qoff = packed_cloud([2, 4, 9, 5], device, dtype)
+    grad_dist = torch.rand(query.shape[0], k, device=device, dtype=torch.float64 if device == "cpu" else torch.float32)
+
+    def grads(fn):
+        q, r = query.clone().requires_grad_(), ref.clone().requires_grad_()
+        _, dist = fn(q, qoff, r, off, k)
+        torch.autograd.backward(dist, torch.where(torch.isinf(dist), 0, grad_dist))
+        return q.grad, r.grad
+
+    for got, want in zip(grads(knn), grads(knn_reference)):
+        torch.testing.assert_close(got, want)
+    if device == "cpu":
+        def finite_dist(q, r):
+            return knn(q, qoff, r, off, k)[1].nan_to_num(posinf=0)
+        assert torch.autograd.gradcheck(finite_dist, (query.clone().requires_grad_(), ref.clone().requires_grad_()))
+    q, r = torch.rand(3, 7, 3, device=device, dtype=dtype), torch.rand(3, 4, 3, device=device, dtype=dtype)
+    got_q, got_r = torch.autograd.grad(knn_dense_rows(q.requires_grad_(), r.requires_grad_(), 6)[1]
+                                       .nan_to_num(posinf=0).sum(), (q, r))
+    want = torch.autograd.grad(knn_reference(q.reshape(-1, 3), segment_offsets([7] * 3, device), r.reshape(-1, 3),
+                                             segment_offsets([4] * 3, device), 6)[1].nan_to_num(posinf=0).sum(), (q, r))
+    torch.testing.assert_close(got_q, want[0])
+    torch.testing.assert_close(got_r, want[1])
+
+
 def test_opcheck(device):
     points, off = packed_cloud([30, 0, 17], device)
     query, qoff = packed_cloud([5, 2, 9], device)

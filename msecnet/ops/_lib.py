@@ -42,6 +42,13 @@ def register_autograd(name, backward, setup_context):
         torch.library.register_autograd("msecnet::" + name + "_backward", _no_double_backward(name))
 
 
+def register_python_autograd(name, backward, setup_context):
+    """torch.library.register_autograd for msecnet::name whose backward is written in PyTorch ops
+    (so it is differentiable itself), skipped when the extension is not built."""
+    if _LOAD_ERROR is None:
+        torch.library.register_autograd("msecnet::" + name, backward, setup_context=setup_context)
+
+
 def _no_double_backward(name):
     def backward(ctx, *grads):
         raise RuntimeError(f"msecnet.{name} has no double backward (its backward kernel is not differentiable); "

@@ -22,7 +22,10 @@ def interpolate_reference(feat, idx, weight):
 def inverse_distance_weights(dist2):
     """Weights 1/(d + 1e-8), normalised per row; +inf distances (missing neighbours) get weight 0,
     and a row with no neighbour at all (a query whose reference segment is empty) all zeros."""
-    w = 1.0 / (torch.sqrt(dist2.float()) + EPS)
+    d2 = dist2.float()
+    # sqrt's gradient at 0 is inf (times the 0 of a coincident point's offset: NaN); there it is 0
+    moved = d2 > 0
+    w = 1.0 / (torch.where(moved, d2, 1.0).sqrt().where(moved, 0.0) + EPS)
     total = w.sum(-1, keepdim=True)
     return torch.where(total > 0, w / total, 0.0).to(dist2.dtype)
 

@@ -4,14 +4,16 @@ Semantics: for every query row, the k reference rows of the same segment with th
 Euclidean distance, ascending, ties to the lowest index; the query itself is neighbour 0 when the
 sets coincide. When a segment has fewer than k reference points the remaining slots hold index -1
 and distance +inf. Distances are float32 for half/bfloat16/float32 input and float64 for float64.
-No k limit and no N x N matrix: memory is bounded by the output.
+No k limit and no N x N matrix: memory is bounded by the output. The distances are differentiable
+with respect to query and ref (the picks held fixed, as the reference's sort holds them), so a 3-NN
+interpolation's weights pass gradients to the coordinates on every backend.
 """
 import numbers
 
 import torch
 
 from . import _backend, _checks
-from ._lib import ops, register_fake
+from ._lib import ops, register_fake, register_python_autograd
 
 
 def _dist_dtype(dtype):
@@ -110,3 +112,46 @@ def _knn_fake(query, query_offsets, ref, ref_offsets, k):
 def _knn_batched_fake(query, ref, k):
     shape = (query.shape[0] * query.shape[1], k)
     return (query.new_empty(shape, dtype=torch.int64), query.new_empty(shape, dtype=_dist_dtype(query.dtype)))
+
+
+def _dist_backward(query, ref, idx, grad_dist, needs_query, needs_ref):
+    """Gradients of dist2[i, j] = |query[i] - ref[idx[i, j]]|^2 for rows (m, 3) / (n, 3); missing
+    neighbours (-1, +inf) pass none."""
+    acc = grad_dist.dtype
+    picked = idx.clamp(min=0)
+    g = torch.where(idx >= 0, grad_dist, 0)[..., None] * 2
+    diff = query.to(acc)[:, None, :] - ref.to(acc)[picked]
+    grad_query = (g * diff).sum(1).to(query.dtype) if needs_query else None
+    grad_ref = None
+    if needs_ref:
+        grad_ref = torch.zeros(ref.shape, dtype=acc, device=ref.device)
+        grad_ref = grad_ref.index_add_(0, picked.reshape(-1), (-g * diff).reshape(-1, 3)).to(ref.dtype)
+    return grad_query, grad_ref
+
+
+def _knn_setup(ctx, inputs, output):
+    query, _, ref, _, _ = inputs
+    ctx.save_for_backward(query, ref, output[0])
+
+
+def _knn_backward(ctx, _grad_idx, grad_dist):
+    query, ref, idx = ctx.saved_tensors
+    grad_query, grad_ref = _dist_backward(query, ref, idx, grad_dist, *ctx.needs_input_grad[0:3:2])
+    return grad_query, None, grad_ref, None, None
+
+
+def _knn_batched_setup(ctx, inputs, output):
+    query, ref, _ = inputs
+    ctx.save_for_backward(query, ref, output[0])
+
+
+def _knn_batched_backward(ctx, _grad_idx, grad_dist):
+    query, ref, idx = ctx.saved_tensors
+    grad_query, grad_ref = _dist_backward(query.reshape(-1, 3), ref.reshape(-1, 3), idx, grad_dist,
+                                          *ctx.needs_input_grad[:2])
+    return (None if grad_query is None else grad_query.view(query.shape),
+            None if grad_ref is None else grad_ref.view(ref.shape), None)
+
+
+register_python_autograd("knn", _knn_backward, _knn_setup)
+register_python_autograd("knn_batched", _knn_batched_backward, _knn_batched_setup)
