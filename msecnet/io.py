@@ -259,6 +259,7 @@ def write_pcpnet_shape(folder, name, points, normals=None, curv=None, pidx=None,
     must not pass for this cloud's). The .xyz, which makes the cloud exist for `read_pcpnet_shape`,
     goes first and comes back last, so an interrupted write leaves the old cloud, none, or the new."""
     values = {"points": points, "normals": normals, "curv": curv, "pidx": pidx}
+    _check_shape_arrays(name, values)
     paths = {field: pcpnet_file(folder, name, field) for field in values}
     if not overwrite:
         for path in paths.values():
@@ -272,6 +273,28 @@ def write_pcpnet_shape(folder, name, points, normals=None, curv=None, pidx=None,
         if field in texts:
             write_text(paths[field], texts[field], overwrite=True)
     return [paths[field] for field in ("points", "normals", "curv", "pidx") if field in texts]
+
+
+def _check_shape_arrays(name, values):
+    """Refuse, before any file is written, what `read_pcpnet_shape` would refuse on reading back."""
+    points = np.asarray(values["points"])
+    for field, (_, ncols) in PCPNET_FIELDS.items():
+        value = values[field]
+        if value is None:
+            continue
+        array = np.asarray(value)
+        if array.ndim != 2 or array.shape[1] != ncols or len(array) == 0:
+            raise ValueError(f"cloud {name!r}: {field} must be a non-empty (n, {ncols}) array, got shape {array.shape}")
+        if not np.issubdtype(array.dtype, np.number) or np.iscomplexobj(array) or not np.isfinite(array).all():
+            raise ValueError(f"cloud {name!r}: {field} must be finite real numbers (no NaN/Inf)")
+        if len(array) != len(points):
+            raise ValueError(f"cloud {name!r}: {field} has {len(array)} rows but points has {len(points)}")
+    if values["pidx"] is not None:
+        pidx = np.asarray(values["pidx"])
+        if pidx.ndim != 1 or len(pidx) == 0 or not np.issubdtype(pidx.dtype, np.integer):
+            raise ValueError(f"cloud {name!r}: pidx must be a non-empty 1-D integer array, got {pidx.dtype} {pidx.shape}")
+        if pidx.min() < 0 or pidx.max() >= len(points) or np.unique(pidx).size != pidx.size:
+            raise ValueError(f"cloud {name!r}: pidx must be distinct 0-based indices below {len(points)}")
 
 
 # --------------------------------------------------------------------------------------------- PLY

@@ -66,6 +66,21 @@ def test_pcpnet_shape_is_written_whole_or_not_at_all(tmp_path, monkeypatch):
             io.read_pcpnet_shape(folder, "s")
 
 
+@pytest.mark.parametrize("field, value, problem", [
+    ("points", np.zeros((0, 3)), "non-empty"), ("points", np.zeros((5, 2)), r"\(n, 3\)"),
+    ("points", np.full((5, 3), np.nan), "finite"), ("points", np.zeros((5, 3), dtype=complex), "finite real"),
+    ("normals", np.zeros((4, 3)), "4 rows but points has 5"), ("normals", np.full((5, 3), np.inf), "finite"),
+    ("curv", np.zeros((5, 3)), r"\(n, 2\)"), ("pidx", np.array([0, 5]), "below 5"),
+    ("pidx", np.array([1, 1]), "distinct"), ("pidx", np.array([0.5]), "integer"), ("pidx", np.array([], int), "non-empty"),
+])
+def test_pcpnet_shape_refuses_what_it_could_not_read_back(tmp_path, field, value, problem):
+    arrays = dict(points=np.zeros((5, 3)), normals=np.zeros((5, 3)), curv=np.zeros((5, 2)), pidx=np.array([0, 4]))
+    arrays[field] = value
+    with pytest.raises(ValueError, match=f"cloud 's': {field} .*{problem}"):
+        io.write_pcpnet_shape(tmp_path, "s", **arrays)
+    assert os.listdir(tmp_path) == []
+
+
 def test_writers_refuse_to_overwrite(tmp_path):
     p, _ = _cloud()
     io.write_point_cloud(tmp_path / "a.xyz", p)
