@@ -23,10 +23,11 @@ step_build() {
   echo "commit ${MSECNET_COMMIT:-unknown}"
   if [ -f .carry/_C.so ] && [ "${REBUILD:-0}" != 1 ]; then
     cp .carry/_C.so msecnet/_C$(python -c "import sysconfig;print(sysconfig.get_config_var('EXT_SUFFIX'))")
-    log "using carried build"; return
+    log "using carried build"
+  else
+    MAX_JOBS=16 python setup.py build_ext --inplace > "$LOGS/build.log" 2>&1 || { tail -40 "$LOGS/build.log"; exit 1; }
+    [ "${KEEP_BUILD:-0}" = 1 ] && cp msecnet/_C*.so "$OUT/_C.so"
   fi
-  MAX_JOBS=16 python setup.py build_ext --inplace > "$LOGS/build.log" 2>&1 || { tail -40 "$LOGS/build.log"; exit 1; }
-  [ "${KEEP_BUILD:-0}" = 1 ] && cp msecnet/_C*.so "$OUT/_C.so"
   python -c "import msecnet.ops as o; assert o.has_cuda_kernels(), 'no CUDA kernels in the build'"
 }
 step_tests() {
@@ -147,6 +148,7 @@ bench_inference_in() {
   (cd "$dir" && PYTHONPATH=$dir timeout "${INFER_SECONDS:-600}" python benchmarks/bench_inference.py --device cuda --d-fused ${INFER_WIDTHS:-256 512 1024} \
      --backends native --repeats 5 ${INFER_ARGS:-} --json "$LOGS/$name.json" "$@")
 }
+# The native backend only: the pure-PyTorch reference takes ~20 s a run (bench-infer-ref times it).
 # INFER_TAG names a second run's files in the same call (bench_inference$INFER_TAG.json, its profile);
 # INFER_TRACE=1 adds the profiled calls' Chrome trace.
 step_bench-infer() {
