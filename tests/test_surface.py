@@ -66,6 +66,19 @@ def test_each_component_gets_its_own_seed(seed):
     np.testing.assert_allclose(oriented, outward)
 
 
+def test_repeated_points_orient_with_their_surface(seed):
+    """A point stored more than k times (merged scans, or a cloud upsampled by repetition) had only
+    its own copies as neighbours: every such group became a component seeded on its own, and about
+    half the groups of a sphere pointed inward. The graph is built over the distinct positions."""
+    rng = np.random.default_rng(seed)
+    points, outward = sphere(600, rng)
+    points, outward = np.repeat(points, 12, axis=0), np.repeat(outward, 12, axis=0)
+    oriented = orient_normals(points, random_flips(outward, rng))
+    np.testing.assert_allclose(oriented, outward)
+    single = orient_normals(np.zeros((5, 3)), random_flips(np.repeat(outward[:1], 5, axis=0), rng))
+    np.testing.assert_allclose(single, np.repeat(single[:1], 5, axis=0))  # one position, one sign
+
+
 def test_viewpoint_orients_a_scan_towards_the_scanner(seed):
     rng = np.random.default_rng(seed)
     points, outward = sphere(4000, rng)

@@ -13,7 +13,7 @@ import torch
 from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
 
-from msecnet.inference.estimate import normalised
+from msecnet.inference.estimate import distinct_points, normalised
 from msecnet.ops import knn
 
 # Keeps every graph edge strictly positive: scipy's sparse graphs treat an explicit zero as "no edge".
@@ -151,11 +151,20 @@ def _signs_towards(points, unit_normals, viewpoint):
 
 
 def _knn_rows(query, k):
+    """kNN rows over the distinct positions of `query`, as the rows of their first copies: kNN over
+    every row would give a point stored more than k times only its own copies, a component of its
+    own and a sign of its own. Each row holds the point's first copy (distance 0), linking the copies."""
     if not isinstance(k, (int, np.integer)) or k < 1:
         raise ValueError(f"k must be a positive integer, got {k!r}")
-    offsets = torch.tensor([query.shape[0]], dtype=torch.int32, device=query.device)
-    idx, _ = knn(query, offsets, query, offsets, min(int(k) + 1, query.shape[0]))  # +1: the point itself
-    return idx.cpu().numpy()
+    distinct, copy_of = distinct_points(query)
+    n, m = query.shape[0], distinct.shape[0]
+    offsets = torch.tensor([m], dtype=torch.int32, device=query.device)
+    idx, _ = knn(distinct, offsets, distinct, offsets, min(int(k) + 1, m))  # +1: the point itself
+    if m == n:  # no duplicates: distinct_points kept every row in place
+        return idx.cpu().numpy()
+    first = torch.full((m,), n, device=query.device).scatter_reduce_(
+        0, copy_of, torch.arange(n, device=query.device), reduce="amin")
+    return first[idx[copy_of]].cpu().numpy()
 
 
 def _as_numpy(name, array):
