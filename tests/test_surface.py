@@ -244,6 +244,29 @@ def test_render_writes_pictures(tmp_path):
 
 
 
+def test_render_writes_like_the_other_writers(tmp_path, monkeypatch):
+    """Pictures went straight to savefig: a missing folder failed after the drawing ("[Errno 2] No
+    such file or directory", where orient and reconstruct make it), and an interrupted save left a
+    truncated PNG that blocked the rerun without --overwrite. They are written atomically now."""
+    pytest.importorskip("matplotlib")
+    from matplotlib.figure import Figure
+
+    from msecnet.surface import render
+
+    points, normals = sphere(500, np.random.default_rng(3))
+    render.render_normals(tmp_path / "new" / "normals.png", points, normals)
+    assert _is_png(tmp_path / "new" / "normals.png")
+
+    def interrupted(self, f, **kwargs):
+        f.write(b"\x89PNG\r\n\x1a\n")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Figure, "savefig", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        render.render_normals(tmp_path / "cut.png", points, normals)
+    assert os.listdir(tmp_path) == ["new"]
+
+
 @pytest.mark.parametrize("vmax", [0.0, -5.0, float("nan"), float("inf")])
 def test_render_error_needs_a_positive_finite_scale(tmp_path, vmax):
     from msecnet.surface import render

@@ -3,9 +3,12 @@ truth, and a shaded mesh. Plain matplotlib with the Agg backend (`pip install ms
 works on headless machines. Clouds are drawn as z-buffered splats (a 3-D scatter lets the far side
 show through); huge inputs are subsampled (clouds) or vertex-clustered (meshes) to keep a render
 within seconds."""
+import os
+
 import numpy as np
 
 from ..evaluation.metrics import angle_errors
+from ..io import atomic_write
 from ..utils import pyplot
 from .orient import _as_numpy
 
@@ -202,5 +205,9 @@ def _view_light(view):
 
 
 def _save(plt, fig, path):
-    fig.savefig(path)
-    plt.close(fig)
+    """Atomically, as msecnet.io writes (the CLI refuses an existing output before drawing)."""
+    try:
+        fmt = os.path.splitext(os.fspath(path))[1][1:].lower() or "png"
+        atomic_write(path, lambda f: fig.savefig(f, format=fmt), overwrite=True)
+    finally:
+        plt.close(fig)
