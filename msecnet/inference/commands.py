@@ -17,8 +17,12 @@ def run_predict(args):
     io.check_output(output, [args.input], args.overwrite, may_replace_inputs=True)  # before the long estimate
     points, _ = io.read_point_cloud(args.input, with_normals=False)
     options = model_kwargs(args)
+    tuning = {"precision": args.precision, "batch_size": args.batch_size, "merge": args.merge, "seed": args.seed}
+    given = {name: value for name, value in tuning.items() if value is not None}  # None: estimate_normals' default
     if args.method == "msecnet":
-        options.update(precision=args.precision, batch_size=args.batch_size, merge=args.merge, seed=args.seed)
+        options.update(given)
+    elif given:
+        raise ValueError(f"--{next(iter(given)).replace('_', '-')} only applies to --method msecnet")
     start = time.perf_counter()
     normals = predict_normals(points, args.method, args.k, default_device(args), **options)
     if args.oriented:
@@ -44,15 +48,15 @@ def add_commands(subparsers):
     p.add_argument("-o", "--output", metavar="OUTPUT", default=None,
                    help="where to write points + normals (default INPUT_normals.ply)")
     add_method_arguments(p)
-    p.add_argument("--precision", choices=sorted(PRECISIONS), default="fp32",
+    p.add_argument("--precision", choices=sorted(PRECISIONS), default=None,
                    help="msecnet compute precision: fp32 (default), tf32, bf16 or fp16 (the last two on CUDA only)")
     p.add_argument("--batch-size", type=positive_int, default=None,
                    help="patches per forward pass (default 128 on CUDA, 16 on the CPU); lower it if the GPU "
                         "runs out of memory")
-    p.add_argument("--merge", choices=sorted(MERGES), default="ema",
+    p.add_argument("--merge", choices=sorted(MERGES), default=None,
                    help="how a point's predictions from overlapping patches combine: ema (the authors' sign-"
                         "aligned moving average, default) or mean (the paper's sign-aligned mean)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the patch cover (default 0); same seed, same result")
+    p.add_argument("--seed", type=int, default=None, help="seed of the patch cover (default 0); same seed, same result")
     p.add_argument("--oriented", action="store_true",
                    help="make the normals' signs consistent and outward (minimum-spanning-tree propagation)")
     p.add_argument("--overwrite", action="store_true", help="allow replacing OUTPUT, even when it is the input")
