@@ -298,6 +298,20 @@ def test_cli_orient_then_render(tmp_path, capsys):
         assert "RMSE 0.00" in capsys.readouterr().out and _is_png(picture)
 
 
+@pytest.mark.parametrize("options, unused", [(["--max-error", "30"], "--max-error"),
+                                             (["--oriented-error"], "--oriented-error"),
+                                             (["--mesh", "--normals", "x.normals"], "--normals"),
+                                             (["--mesh", "--ground-truth", "x.normals"], "--ground-truth")])
+def test_cli_render_refuses_options_it_would_ignore(tmp_path, capsys, options, unused):
+    """--max-error and --oriented-error shape the error picture of --ground-truth, --normals and
+    --ground-truth a cloud's picture; elsewhere they were accepted and ignored."""
+    source = tmp_path / "cloud.ply"
+    write_point_cloud(source, *sphere(100, np.random.default_rng(0)))
+    assert cli.main(["render", str(source), "-o", str(tmp_path / "x.png"), *options]) == 2
+    assert f"{unused} " in capsys.readouterr().err
+    assert not os.path.exists(tmp_path / "x.png")
+
+
 def test_cli_reconstruct(tmp_path, capsys):
     pytest.importorskip("open3d")
     points, outward = sphere(3000, np.random.default_rng(6))

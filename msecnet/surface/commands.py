@@ -46,7 +46,8 @@ def add_commands(subparsers):
     p.add_argument("-o", "--output", required=True, help="PNG to write")
     p.add_argument("--ground-truth", metavar="FILE", help="reference normals: draw the angle error against them")
     p.add_argument("--oriented-error", action="store_true", help="count sign flips as error (default: unoriented)")
-    p.add_argument("--max-error", type=float, default=60.0, help="degrees at the top of the colour scale (default 60)")
+    p.add_argument("--max-error", type=float, default=None,
+                   help="degrees at the top of the colour scale of --ground-truth (default 60)")
     p.add_argument("--mesh", action="store_true",
                    help="INPUT is a triangle mesh (.ply; other formats are read through Open3D: msecnet[recon])")
     p.add_argument("--up", choices=("x", "y", "z"), default="y", help="axis drawn vertical (default y, as in PCPNet)")
@@ -121,6 +122,13 @@ def run_reconstruct(args):
 def run_render(args):
     from . import render
 
+    error_only = not args.ground_truth
+    for option, given, needs in (("--normals", args.mesh and args.normals, "a cloud, not --mesh"),
+                                 ("--ground-truth", args.mesh and args.ground_truth, "a cloud, not --mesh"),
+                                 ("--oriented-error", error_only and args.oriented_error, "--ground-truth"),
+                                 ("--max-error", error_only and args.max_error is not None, "--ground-truth")):
+        if given:
+            raise ValueError(f"{option} only applies with {needs}")
     _check_output(args, (".png",))
     render.pyplot()  # fail on a missing extra before reading anything
     if args.mesh:
@@ -133,7 +141,8 @@ def run_render(args):
         if args.ground_truth:
             reference = read_normals(args.ground_truth, len(points))
             rmse = render.render_error(args.output, points, normals, reference, oriented=args.oriented_error,
-                                       title=args.title, up=args.up, vmax=args.max_error)
+                                       title=args.title, up=args.up,
+                                       vmax=60.0 if args.max_error is None else args.max_error)
             print(f"angle error RMSE {rmse:.2f} degrees")
         else:
             render.render_normals(args.output, points, normals, title=args.title, up=args.up)
