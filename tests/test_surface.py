@@ -312,6 +312,21 @@ def test_cli_render_refuses_options_it_would_ignore(tmp_path, capsys, options, u
     assert not os.path.exists(tmp_path / "x.png")
 
 
+def test_cli_orient_writes_unit_normals(tmp_path):
+    """Normals of any length are oriented (only their signs matter), but `orient` wrote them back
+    at that length, and a .txt or .npy table whose columns 4-6 are not unit vectors reads back as a
+    cloud without normals ("has no normals; pass --normals FILE")."""
+    rng = np.random.default_rng(7)
+    points, outward = sphere(300, rng)
+    write_point_cloud(tmp_path / "cloud.xyz", points)
+    np.savetxt(tmp_path / "short.normals", random_flips(outward, rng) * 1e-3)
+    out = tmp_path / "oriented.txt"
+    assert cli.main(["orient", str(tmp_path / "cloud.xyz"), "--normals", str(tmp_path / "short.normals"),
+                     "-o", str(out)]) == 0
+    _, oriented = read_point_cloud(out)
+    np.testing.assert_allclose(oriented, outward, atol=1e-6)
+
+
 def test_cli_reconstruct(tmp_path, capsys):
     pytest.importorskip("open3d")
     points, outward = sphere(3000, np.random.default_rng(6))

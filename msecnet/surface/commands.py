@@ -15,7 +15,7 @@ def add_commands(subparsers):
         "orient", help="make unoriented normals consistent and outward (MST propagation, Hoppe 1992)",
         description="Orient normals consistently (minimum spanning tree over the kNN graph, one seed per "
                     "connected component at an extreme point, oriented outward), or towards a scanner "
-                    "position with --viewpoint.")
+                    "position with --viewpoint. The normals are written at unit length.")
     _cloud_arguments(p)
     p.add_argument("-o", "--output", required=True, help="oriented cloud to write (.ply, .xyz + .normals, .txt, .npy, .npz)")
     p.add_argument("--viewpoint", type=float, nargs=3, metavar=("X", "Y", "Z"),
@@ -98,6 +98,7 @@ def run_orient(args):
     start = time.perf_counter()
     oriented = orient_normals(points, normals, k=args.k, viewpoint=args.viewpoint)
     seconds = time.perf_counter() - start
+    oriented = oriented / np.linalg.norm(oriented, axis=1, keepdims=True)  # unit: tables read back as normals
     write_point_cloud(args.output, points, oriented, overwrite=args.overwrite)
     flipped = int((np.einsum("ij,ij->i", oriented, normals) < 0).sum())
     print(f"oriented {len(points):,} normals in {seconds:.2f} s ({flipped:,} flipped) -> {args.output}")
