@@ -1,6 +1,7 @@
 """Normal orientation, Poisson reconstruction and rendering (msecnet.surface)."""
 import os
 import sys
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -168,6 +169,24 @@ def test_missing_open3d_names_the_extra(monkeypatch):
     points, normals = sphere(100, np.random.default_rng(0))
     with pytest.raises(RuntimeError, match=r"pip install msecnet\[recon\]"):
         poisson_reconstruct(points, normals)
+
+
+def test_poisson_keeps_georeferenced_clouds_precise(monkeypatch):
+    """Open3D's Poisson runs in float32 from its first step: it casts each coordinate on reading
+    (Execute<float>, SurfaceReconstructionPoisson.cpp), which rounds a UTM northing to 0.5 m and
+    the mesh with it. A stand-in for Open3D that does the same returns the cloud as its vertices."""
+    def poisson(cloud, depth, scale, linear_fit):
+        vertices = np.asarray(cloud.points, dtype=np.float32).astype(np.float64)
+        return SimpleNamespace(vertices=vertices, triangles=np.array([[0, 1, 2]])), np.ones(len(vertices))
+
+    monkeypatch.setitem(sys.modules, "open3d", SimpleNamespace(
+        utility=SimpleNamespace(Vector3dVector=np.asarray),
+        geometry=SimpleNamespace(PointCloud=SimpleNamespace,
+                                 TriangleMesh=SimpleNamespace(create_from_point_cloud_poisson=poisson))))
+    points, normals = sphere(200, np.random.default_rng(1))
+    utm = points * 10 + [512345.0, 4123456.0, 250.0]
+    vertices, _, _ = poisson_reconstruct(utm, normals)
+    np.testing.assert_allclose(vertices, utm, rtol=0, atol=1e-4)
 
 
 def test_poisson_reconstructs_a_sphere_and_trims(tmp_path):

@@ -39,8 +39,11 @@ def poisson_reconstruct(points, normals, depth=9, trim_quantile=0.0, scale=1.1, 
     if not 0.0 <= trim_quantile < 1.0:
         raise ValueError(f"trim_quantile must be in [0, 1), got {trim_quantile!r}")
     o3d = open3d_module()
+    # Open3D casts each coordinate to float32 on reading (Execute<float>): centred in float64 first,
+    # a georeferenced scan (UTM: ~10 digits) keeps its precision, and the mesh is moved back.
+    centre = (pts.min(0) + pts.max(0)) / 2
     cloud = o3d.geometry.PointCloud()
-    cloud.points = o3d.utility.Vector3dVector(pts)
+    cloud.points = o3d.utility.Vector3dVector(pts - centre)
     cloud.normals = o3d.utility.Vector3dVector(nrm)
     mesh, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
         cloud, depth=depth, scale=scale, linear_fit=linear_fit)
@@ -49,7 +52,7 @@ def poisson_reconstruct(points, normals, depth=9, trim_quantile=0.0, scale=1.1, 
         low = densities < np.quantile(densities, trim_quantile)
         mesh.remove_vertices_by_mask(low)
         densities = densities[~low]
-    return np.asarray(mesh.vertices), np.asarray(mesh.triangles, dtype=np.int64), densities
+    return np.asarray(mesh.vertices) + centre, np.asarray(mesh.triangles, dtype=np.int64), densities
 
 
 def write_mesh(path, vertices, faces, overwrite=False):
