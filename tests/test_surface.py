@@ -346,6 +346,22 @@ def test_cli_orient_writes_unit_normals(tmp_path):
     np.testing.assert_allclose(oriented, outward, atol=1e-6)
 
 
+def test_cli_normals_from_a_numpy_array(tmp_path):
+    """--normals normals.npy holding the (n, 3) array that numpy.save writes was read as a cloud
+    without normals ("normals.npy holds no normals")."""
+    rng = np.random.default_rng(8)
+    points, outward = sphere(300, rng)
+    write_point_cloud(tmp_path / "cloud.xyz", points)
+    np.save(tmp_path / "normals.npy", random_flips(outward, rng).astype(np.float32))
+    out = tmp_path / "oriented.ply"
+    assert cli.main(["orient", str(tmp_path / "cloud.xyz"), "--normals", str(tmp_path / "normals.npy"),
+                     "-o", str(out)]) == 0
+    np.testing.assert_allclose(read_point_cloud(out)[1], outward, atol=1e-6)
+    np.save(tmp_path / "short.npy", outward[:-1])
+    assert cli.main(["orient", str(tmp_path / "cloud.xyz"), "--normals", str(tmp_path / "short.npy"),
+                     "-o", str(tmp_path / "x.ply")]) == 2
+
+
 def test_cli_reconstruct(tmp_path, capsys):
     pytest.importorskip("open3d")
     points, outward = sphere(3000, np.random.default_rng(6))
