@@ -13,6 +13,16 @@ inline void check_points(const at::Tensor& t, const char* name) {
   MSECNET_CHECK(t.is_contiguous(), name, " must be contiguous");
 }
 
+// Coordinates must be finite: the kernels would answer a NaN query with no neighbours, never pick a
+// NaN point, and have FPS pick a NaN/Inf point for every later sample, all silently. Checked here on
+// the CPU; on CUDA it would cost a device->host sync (the Python entry points check where they may).
+inline void check_finite_points(const at::Tensor& t, const char* name) {
+  if (!t.is_cpu() || t.numel() == 0 || at::isfinite(t).all().item<bool>()) return;
+  const int64_t row = at::isfinite(t).all(-1).logical_not().nonzero().min().item<int64_t>();
+  MSECNET_CHECK(false, name, " contains NaN or Inf coordinates (first bad row: ", row,
+                "); remove or repair those points first");
+}
+
 inline void check_batched_points(const at::Tensor& t, const char* name) {
   MSECNET_CHECK(t.dim() == 3 && t.size(2) == 3, name, " must have shape (B, N, 3), got ", t.sizes());
   MSECNET_CHECK(t.is_contiguous(), name, " must be contiguous");

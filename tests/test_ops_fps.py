@@ -178,3 +178,16 @@ def test_native_op_checks():
         op(points, off.long(), soff, 10, 0)
     with pytest.raises(RuntimeError, match="msecnet: fps on the CPU takes float32 or float64"):
         op(points.half(), off, soff, 10, 0)
+
+
+@pytest.mark.parametrize("size, count", [(10, 6), (5000, 70)])  # the scan and the bucket-tree path
+def test_native_op_rejects_non_finite(size, count):
+    """Called directly, the CPU kernel must not sample a NaN/Inf point over and over (it used to
+    return that row for every later sample): it says which row is bad."""
+    points, off, soff = _packed([size], [count], "cpu")
+    op = torch.ops.msecnet.fps
+    for value in (float("nan"), float("inf")):
+        bad = points.clone()
+        bad[3, 1] = value
+        with pytest.raises(RuntimeError, match=r"msecnet: points contains NaN or Inf coordinates \(first bad row: 3\)"):
+            op(bad, off, soff, count, 0)

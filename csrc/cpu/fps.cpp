@@ -246,6 +246,7 @@ at::Tensor fps_cpu(const at::Tensor& points, const at::Tensor& offsets, const at
   check_offsets(sample_offsets, "sample_offsets", points);
   MSECNET_CHECK(points.scalar_type() == at::kFloat || points.scalar_type() == at::kDouble,
                 "fps on the CPU takes float32 or float64 points, got ", points.scalar_type());
+  check_finite_points(points, "points");
   MSECNET_CHECK(offsets.numel() == sample_offsets.numel(), "offsets has ", offsets.numel(),
                 " segments but sample_offsets has ", sample_offsets.numel());
   MSECNET_CHECK(start >= 0, "start must be a non-negative local index, got ", start);
