@@ -374,3 +374,19 @@ def test_kernel_errors(device):
             op(points.double(), off, points.double(), off, 3)
         with pytest.raises(RuntimeError, match="is on"):
             op(points, off, points.cpu(), off.cpu(), 3)
+
+
+@pytest.mark.parametrize("n, k", [(10, 3), (2000, 4), (2000, 16)])  # brute force, grid grouped by cell, grid
+def test_kernel_rejects_non_finite_cpu(n, k):
+    """Called directly, the CPU kernels used to answer a NaN query with no neighbours at all (-1, +inf)
+    and never pick a NaN ref point, silently; now they say which row is bad, as knn() does."""
+    points, off = packed_cloud([n], "cpu")
+    for value in (float("nan"), float("inf")):
+        bad = points.clone()
+        bad[7, 0] = value
+        with pytest.raises(RuntimeError, match=r"msecnet: query contains NaN or Inf coordinates \(first bad row: 7\)"):
+            torch.ops.msecnet.knn(bad, off, points, off, k)
+        with pytest.raises(RuntimeError, match=r"msecnet: ref contains NaN or Inf coordinates \(first bad row: 7\)"):
+            torch.ops.msecnet.knn(points, off, bad, off, k)
+        with pytest.raises(RuntimeError, match=r"msecnet: query contains NaN or Inf.*row: 7\)"):
+            torch.ops.msecnet.knn_batched(bad.view(2, -1, 3), points.view(2, -1, 3), k)

@@ -357,6 +357,8 @@ std::tuple<at::Tensor, at::Tensor> knn_cpu(const at::Tensor& query, const at::Te
                 ref.scalar_type(), ") must have the same dtype");
   MSECNET_CHECK(query.scalar_type() == at::kFloat || query.scalar_type() == at::kDouble,
                 "knn on the CPU takes float32 or float64 points, got ", query.scalar_type());
+  check_finite_points(query, "query");
+  check_finite_points(ref, "ref");
   check_offsets(query_offsets, "query_offsets", query);
   check_offsets(ref_offsets, "ref_offsets", ref);
   MSECNET_CHECK(query_offsets.numel() == ref_offsets.numel(), "query_offsets has ", query_offsets.numel(),
