@@ -38,8 +38,11 @@ inline void check_index_range(const at::Tensor& idx, int64_t num_rows, const cha
   if (!idx.is_cpu() || idx.numel() == 0) return;
   auto [lo, hi] = at::aminmax(idx);
   const int64_t lo_v = lo.item<int64_t>(), hi_v = hi.item<int64_t>();
-  MSECNET_CHECK(lo_v >= (allow_none ? -1 : 0) && hi_v < num_rows, name, " holds indices in [", lo_v, ", ", hi_v,
-                "] but valid entries are ", allow_none ? "-1 (none) or " : "", "rows 0..", num_rows - 1);
+  if (lo_v >= (allow_none ? -1 : 0) && hi_v < num_rows) return;
+  MSECNET_CHECK(num_rows > 0, name, " holds indices in [", lo_v, ", ", hi_v, "] but there are no rows to index",
+                allow_none ? ", so every entry must be -1 (none)" : "");
+  MSECNET_CHECK(false, name, " holds indices in [", lo_v, ", ", hi_v, "] but valid entries are ",
+                allow_none ? "-1 (none) or " : "", "rows 0..", num_rows - 1);
 }
 
 struct InverseMap {

@@ -148,6 +148,16 @@ def test_errors_name_the_problem(device):
         mops.three_nn_interpolate_packed(query.reshape(8, 3), qoff, ref.reshape(10, 3), roff, torch.rand(9, 2, device=device))
 
 
+def test_kernel_index_error_without_rows():
+    """An index into a tensor without rows used to be told that valid entries are "rows 0..-1"."""
+    with pytest.raises(RuntimeError, match=r"idx holds indices in \[0, 0\] but there are no rows to index, so "
+                                           r"every entry must be -1 \(none\)"):
+        torch.ops.msecnet.interpolate(torch.zeros(0, 4), torch.zeros(1, 1, dtype=torch.int64), torch.ones(1, 1))
+    with pytest.raises(RuntimeError, match=r"idx holds indices in \[-1, 9\] but valid entries are -1 \(none\) "
+                                           r"or rows 0\.\.4"):
+        torch.ops.msecnet.interpolate(torch.zeros(5, 4), torch.tensor([[-1, 9]]), torch.ones(1, 2))
+
+
 def test_double_backward_raises():
     """The backward kernels are not differentiable: a second derivative must fail, not be None."""
     feat = torch.rand(3, 2, dtype=torch.float64, requires_grad=True)
