@@ -11,15 +11,20 @@
 
 namespace msecnet {
 
-// A (rows, C) feature tensor: CPU float32/float64, CUDA additionally float16/bfloat16.
-inline void check_features(const at::Tensor& t, const char* name) {
-  MSECNET_CHECK(t.dim() == 2, name, " must have shape (n, C), got ", t.sizes());
-  MSECNET_CHECK(t.is_contiguous(), name, " must be contiguous");
+// Feature dtypes: CPU float32/float64, CUDA additionally float16/bfloat16.
+inline void check_feature_dtype(const at::Tensor& t, const char* name) {
   const auto dt = t.scalar_type();
   const bool ok = dt == at::kFloat || dt == at::kDouble ||
                   (t.is_cuda() && (dt == at::kHalf || dt == at::kBFloat16));
   MSECNET_CHECK(ok, name, " has dtype ", dt, "; use float32 or float64",
                 t.is_cuda() ? " (or float16/bfloat16)" : " on the CPU (float16/bfloat16 run on CUDA)");
+}
+
+// A contiguous (rows, C) feature tensor of such a dtype.
+inline void check_features(const at::Tensor& t, const char* name) {
+  MSECNET_CHECK(t.dim() == 2, name, " must have shape (n, C), got ", t.sizes());
+  MSECNET_CHECK(t.is_contiguous(), name, " must be contiguous");
+  check_feature_dtype(t, name);
 }
 
 inline void check_like(const at::Tensor& t, const char* name, const at::Tensor& like, const char* like_name) {
@@ -128,23 +133,25 @@ inline void check_gather_max_backward(const at::Tensor& grad_out, const at::Tens
   check_index_range(argmax, num_rows, "argmax");
 }
 
+// offset and weight of gather_offset_linear(_backward), checked against `like` (g, or grad_out).
 inline void check_offset_linear(const at::Tensor& idx, const at::Tensor& offset, const at::Tensor& weight,
-                                int64_t channels, const at::Tensor& like) {
+                                int64_t channels, const at::Tensor& like, const char* like_name) {
   check_index(idx, like);
   MSECNET_CHECK(offset.dim() == 3 && offset.size(0) == idx.size(0) && offset.size(1) == idx.size(1) &&
                     offset.size(2) == 3,
                 "offset must have shape (m, k, 3) = (", idx.size(0), ", ", idx.size(1), ", 3), got ", offset.sizes());
   MSECNET_CHECK(weight.dim() == 2 && weight.size(0) == channels && weight.size(1) == 3,
                 "weight must have shape (C, 3) = (", channels, ", 3), got ", weight.sizes());
-  check_like(offset, "offset", like, "g");
-  check_like(weight, "weight", like, "g");
+  check_like(offset, "offset", like, like_name);
+  check_like(weight, "weight", like, like_name);
 }
 
 inline void check_offset_linear_backward(const at::Tensor& grad_out, const at::Tensor& idx, const at::Tensor& offset,
                                          const at::Tensor& weight, int64_t num_rows) {
   MSECNET_CHECK(num_rows >= 0, "num_rows must be non-negative, got ", num_rows);
   MSECNET_CHECK(grad_out.dim() == 3, "grad_out must have shape (m, k, C), got ", grad_out.sizes());
-  check_offset_linear(idx, offset, weight, grad_out.size(2), grad_out);
+  check_feature_dtype(grad_out, "grad_out");
+  check_offset_linear(idx, offset, weight, grad_out.size(2), grad_out, "grad_out");
   check_grad(grad_out, {idx.size(0), idx.size(1), weight.size(0)}, offset);
 }
 

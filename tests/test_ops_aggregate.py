@@ -288,3 +288,20 @@ def test_kernel_side_checks():
         torch.ops.msecnet.edge_relu_mean_backward(x, x, idx, larger[:0])
     with pytest.raises(RuntimeError, match="count_larger needs k <= 255"):
         torch.ops.msecnet.edge_relu_mean(x, torch.zeros(5, 256, dtype=torch.int64), True)
+
+
+def test_offset_linear_backward_kernel_checks():
+    """gather_offset_linear_backward's errors name its own arguments (they used to speak of a `g` it
+    does not take) and reject a grad_out dtype the kernel lacks (it used to fail in the dispatch with
+    "not implemented for 'Long'")."""
+    idx = torch.tensor([[0, 1], [5, -1], [2, 2]])
+    grad_out, offset, weight = torch.rand(3, 2, 4), torch.rand(3, 2, 3), torch.rand(4, 3)
+    op = torch.ops.msecnet.gather_offset_linear_backward
+    with pytest.raises(RuntimeError, match="offset has dtype Double but grad_out has Float; cast one"):
+        op(grad_out, idx, offset.double(), weight, 6)
+    with pytest.raises(RuntimeError, match="weight has dtype Double but grad_out has Float; cast one"):
+        op(grad_out, idx, offset, weight.double(), 6)
+    with pytest.raises(RuntimeError, match="grad_out has dtype Long; use float32 or float64"):
+        op(grad_out.long(), idx, offset.long(), weight.long(), 6)
+    with pytest.raises(RuntimeError, match="float16/bfloat16 run on CUDA"):
+        op(grad_out.half(), idx, offset.half(), weight.half(), 6)

@@ -191,7 +191,7 @@ at::Tensor gather_max_backward_cpu(const at::Tensor& grad_out, const at::Tensor&
 at::Tensor gather_offset_linear_cpu(const at::Tensor& g, const at::Tensor& idx, const at::Tensor& offset,
                                     const at::Tensor& weight, bool apply_relu) {
   check_features(g, "g");
-  check_offset_linear(idx, offset, weight, g.size(1), g);
+  check_offset_linear(idx, offset, weight, g.size(1), g, "g");
   check_index_range(idx, g.size(0));
   const int64_t m = idx.size(0), k = idx.size(1), C = g.size(1);
   at::Tensor out = at::empty({m, k, C}, g.options());

@@ -366,7 +366,7 @@ at::Tensor gather_max_backward_cuda(const at::Tensor& grad_out, const at::Tensor
 at::Tensor gather_offset_linear_cuda(const at::Tensor& g, const at::Tensor& idx, const at::Tensor& offset,
                                      const at::Tensor& weight, bool apply_relu) {
   check_features(g, "g");
-  check_offset_linear(idx, offset, weight, g.size(1), g);
+  check_offset_linear(idx, offset, weight, g.size(1), g, "g");
   const c10::cuda::CUDAGuard guard(g.device());
   const int64_t n = g.size(0), m = idx.size(0), k = idx.size(1), C = g.size(1), slots = m * k;
   at::Tensor out = at::empty({m, k, C}, g.options());
