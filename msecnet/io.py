@@ -635,27 +635,40 @@ def check_output(output, inputs, overwrite, may_replace_inputs=False, extensions
 def write_point_cloud(path, points, normals=None, overwrite=False):
     """Write a cloud in the format its extension names (.ply binary, .xyz/.txt/.pts text, .npy, .npz),
     coordinates as precise as given (float32 where it keeps them, else float64). Text formats put
-    normals in a PCPNet-style sibling `.normals` file for .xyz, in columns 4-6 else."""
+    normals in a PCPNet-style sibling `.normals` file for .xyz, in columns 4-6 else. A cloud written
+    without normals refuses (or, with `overwrite`, removes) a sibling `.normals` that would be read
+    back as its normals; replacing an .xyz pair leaves the old cloud, none, or the new when interrupted."""
     path = os.fspath(path)
     ext = os.path.splitext(path)[1].lower()
+    if ext not in CLOUD_EXTENSIONS:
+        raise ValueError(f"{path}: unknown point-cloud extension {ext!r}; use one of {', '.join(CLOUD_EXTENSIONS)}")
     points = coordinate_dtype(points)
     normals = None if normals is None else np.asarray(normals, dtype=np.float32)
     _check_cloud(path, points, normals)
-    for existing in output_paths(path) if normals is not None and not overwrite else ():
-        _refuse_existing(existing)  # before writing either file of an .xyz pair
+    # read_point_cloud takes a sibling .normals for the normals of a cloud that has none: the .xyz pair
+    # writes one, and a cloud written without normals must not find an old one there
+    sibling = os.path.splitext(path)[0] + ".normals"
+    pair = ext == ".xyz" and normals is not None
+    if not overwrite:
+        for existing in [path, sibling] if pair or normals is None else [path]:
+            _refuse_existing(existing)  # before writing any file
+    elif normals is None and os.path.isfile(sibling):
+        os.remove(sibling)
+    cloud_mode = _file_mode(path)
+    if pair and os.path.isfile(path):  # the .xyz goes first and comes back last: old, none, or new
+        os.remove(path)
     if ext == ".ply":
         write_ply(path, points, normals, overwrite=overwrite)
     elif ext == ".xyz":
         if normals is not None:
             write_text_array(output_paths(path)[1], normals, fmt="%.9g", overwrite=overwrite)
         write_text(path, _table_text(points, None), overwrite=overwrite)
+        os.chmod(path, cloud_mode)  # what the replaced .xyz had
     elif ext in (".txt", ".pts"):
         write_text(path, _table_text(points, normals), overwrite=overwrite)
     elif ext == ".npy":
         table = points if normals is None else np.concatenate([points, normals.astype(points.dtype)], 1)
         atomic_write(path, lambda f: np.save(f, table), overwrite=overwrite)
-    elif ext == ".npz":
+    else:  # .npz
         arrays = {"points": points} if normals is None else {"points": points, "normals": normals}
         atomic_write(path, lambda f: np.savez(f, **arrays), overwrite=overwrite)
-    else:
-        raise ValueError(f"{path}: unknown point-cloud extension {ext!r}; use one of {', '.join(CLOUD_EXTENSIONS)}")

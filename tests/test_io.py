@@ -92,6 +92,30 @@ def test_writers_refuse_to_overwrite(tmp_path):
     assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
 
 
+def test_an_xyz_pair_is_written_whole_and_no_old_normals_pass_for_a_new_cloud(tmp_path, monkeypatch):
+    p, n = _cloud(50)
+    io.write_point_cloud(tmp_path / "a.xyz", p, n)
+    # a cloud without normals over the pair: the old .normals must not be read back as its normals
+    with pytest.raises(FileExistsError, match=r"a.normals already exists"):
+        io.write_point_cloud(tmp_path / "a.ply", p)
+    io.write_point_cloud(tmp_path / "a.xyz", p + 1, overwrite=True)
+    assert io.read_point_cloud(tmp_path / "a.xyz")[1] is None and not (tmp_path / "a.normals").exists()
+    # interrupted while replacing a pair: the old cloud or none, never old points with new normals
+    io.write_point_cloud(tmp_path / "a.xyz", p, n, overwrite=True)
+    real = io.atomic_write
+
+    def interrupted(path, *args, **kwargs):
+        if str(path).endswith(".xyz"):
+            raise KeyboardInterrupt
+        real(path, *args, **kwargs)
+
+    monkeypatch.setattr(io, "atomic_write", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        io.write_point_cloud(tmp_path / "a.xyz", p + 2, -n, overwrite=True)
+    with pytest.raises(FileNotFoundError, match="no such file"):
+        io.read_point_cloud(tmp_path / "a.xyz")
+
+
 def test_lists_crlf(tmp_path):
     io.write_list(tmp_path / "l.txt", ["a100k", "b100k_noise_white_1.00e-02"])
     assert (tmp_path / "l.txt").read_bytes() == b"a100k\r\nb100k_noise_white_1.00e-02\r\n"
