@@ -81,6 +81,20 @@ def test_inverse_distance_weights():
     assert torch.equal(mops.inverse_distance_weights(torch.full((1, 3), float("inf"))), torch.zeros(1, 3))
 
 
+def test_inverse_distance_weights_values_are_those_of_the_plain_formula():
+    """The guard that gives a coincident point a zero gradient must change no weight: a NaN (or
+    negative) distance mapped to weight 1e8 as if it were 0, turning a NaN row into a valid one."""
+    inf, nan = float("inf"), float("nan")
+    dist2 = torch.tensor([[0.0, 0.0, nan], [nan, 1.0, 4.0], [-1.0, 0.5, 2.0], [-0.0, 1.0, inf], [inf, inf, inf],
+                          [1e-45, 0.0, 3.0], [0.25, 9.0, inf]])
+    for dtype in (torch.float32, torch.float64, torch.float16, torch.bfloat16):
+        d2 = dist2.to(dtype)
+        w = 1.0 / (torch.sqrt(d2.float()) + 1e-8)
+        total = w.sum(-1, keepdim=True)
+        want = torch.where(total > 0, w / total, 0.0).to(dtype)
+        torch.testing.assert_close(mops.inverse_distance_weights(d2), want, rtol=0, atol=0, equal_nan=True)
+
+
 def test_coordinate_gradients_are_finite_where_a_query_sits_on_a_reference_point(device, seed):
     """A dense point that was also sampled (distance 0) gave NaN coordinate gradients through sqrt."""
     ref = torch.rand(2, 9, 3, device=device)

@@ -23,8 +23,9 @@ def inverse_distance_weights(dist2):
     """Weights 1/(d + 1e-8), normalised per row; +inf distances (missing neighbours) get weight 0,
     and a row with no neighbour at all (a query whose reference segment is empty) all zeros."""
     d2 = dist2.float()
-    # sqrt's gradient at 0 is inf (times the 0 of a coincident point's offset: NaN); there it is 0
-    moved = d2 > 0
+    # sqrt's gradient at 0 is inf (times the 0 of a coincident point's offset: NaN); there it is 0.
+    # != 0, not > 0: a NaN or negative distance stays NaN, as sqrt makes it, rather than pass for 0
+    moved = d2 != 0
     w = 1.0 / (torch.where(moved, d2, 1.0).sqrt().where(moved, 0.0) + EPS)
     total = w.sum(-1, keepdim=True)
     return torch.where(total > 0, w / total, 0.0).to(dist2.dtype)
