@@ -276,6 +276,21 @@ def test_distances_are_differentiable_like_the_reference(device, seed):
     torch.testing.assert_close(got_r, want[1])
 
 
+def test_distance_gradients_without_any_reference_point(device):
+    """A ref with no rows (every segment empty): all slots are missing (-1, +inf), so the gradients
+    are zeros, as the reference's; the backward indexed row 0 of the empty ref and raised IndexError."""
+    for fn in (knn, knn_reference):
+        q = torch.rand(4, 3, device=device).requires_grad_()
+        r = torch.zeros(0, 3, device=device).requires_grad_()
+        _, dist = fn(q, segment_offsets([1, 3], device), r, segment_offsets([0, 0], device), 2)
+        grad_q, grad_r = torch.autograd.grad(dist.nan_to_num(posinf=0).sum(), (q, r))
+        assert torch.equal(grad_q, torch.zeros_like(q)) and grad_r.shape == (0, 3)
+    q = torch.rand(2, 5, 3, device=device).requires_grad_()
+    r = torch.zeros(2, 0, 3, device=device).requires_grad_()
+    grad_q, grad_r = torch.autograd.grad(knn_dense_rows(q, r, 3)[1].nan_to_num(posinf=0).sum(), (q, r))
+    assert torch.equal(grad_q, torch.zeros_like(q)) and grad_r.shape == (2, 0, 3)
+
+
 def test_opcheck(device):
     points, off = packed_cloud([30, 0, 17], device)
     query, qoff = packed_cloud([5, 2, 9], device)

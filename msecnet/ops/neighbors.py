@@ -117,6 +117,8 @@ def _knn_batched_fake(query, ref, k):
 def _dist_backward(query, ref, idx, grad_dist, needs_query, needs_ref):
     """Gradients of dist2[i, j] = |query[i] - ref[idx[i, j]]|^2 for rows (m, 3) / (n, 3); missing
     neighbours (-1, +inf) pass none."""
+    if ref.shape[0] == 0:  # every slot is missing, and there is no row 0 to stand in for the picks
+        return (torch.zeros_like(query) if needs_query else None), (torch.zeros_like(ref) if needs_ref else None)
     acc = grad_dist.dtype
     picked = idx.clamp(min=0)
     g = torch.where(idx >= 0, grad_dist, 0)[..., None] * 2
