@@ -637,7 +637,8 @@ def write_point_cloud(path, points, normals=None, overwrite=False):
     coordinates as precise as given (float32 where it keeps them, else float64). Text formats put
     normals in a PCPNet-style sibling `.normals` file for .xyz, in columns 4-6 else. A cloud written
     without normals refuses (or, with `overwrite`, removes) a sibling `.normals` that would be read
-    back as its normals; replacing an .xyz pair leaves the old cloud, none, or the new when interrupted."""
+    back as its normals; replacing an .xyz pair, or a cloud whose old .normals goes, leaves the old
+    cloud, none, or the new when interrupted."""
     path = os.fspath(path)
     ext = os.path.splitext(path)[1].lower()
     if ext not in CLOUD_EXTENSIONS:
@@ -652,18 +653,20 @@ def write_point_cloud(path, points, normals=None, overwrite=False):
     if not overwrite:
         for existing in [path, sibling] if pair or normals is None else [path]:
             _refuse_existing(existing)  # before writing any file
-    elif normals is None and os.path.isfile(sibling):
-        os.remove(sibling)
+    old_normals = overwrite and normals is None and os.path.isfile(sibling)
     cloud_mode = _file_mode(path)
-    if pair and os.path.isfile(path):  # the .xyz goes first and comes back last: old, none, or new
+    # the cloud goes first and comes back last: old, none, or new (never the old points without the
+    # .normals removed below, nor the old points with the pair's new one)
+    if (pair or old_normals) and os.path.isfile(path):
         os.remove(path)
+    if old_normals:
+        os.remove(sibling)
     if ext == ".ply":
         write_ply(path, points, normals, overwrite=overwrite)
     elif ext == ".xyz":
         if normals is not None:
             write_text_array(output_paths(path)[1], normals, fmt="%.9g", overwrite=overwrite)
         write_text(path, _table_text(points, None), overwrite=overwrite)
-        os.chmod(path, cloud_mode)  # what the replaced .xyz had
     elif ext in (".txt", ".pts"):
         write_text(path, _table_text(points, normals), overwrite=overwrite)
     elif ext == ".npy":
@@ -672,3 +675,4 @@ def write_point_cloud(path, points, normals=None, overwrite=False):
     else:  # .npz
         arrays = {"points": points} if normals is None else {"points": points, "normals": normals}
         atomic_write(path, lambda f: np.savez(f, **arrays), overwrite=overwrite)
+    os.chmod(path, cloud_mode)  # what a replaced cloud had, also where it was removed first

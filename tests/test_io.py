@@ -116,6 +116,32 @@ def test_an_xyz_pair_is_written_whole_and_no_old_normals_pass_for_a_new_cloud(tm
         io.read_point_cloud(tmp_path / "a.xyz")
 
 
+def test_a_cloud_without_normals_replacing_a_pair_never_leaves_the_old_points_without_theirs(tmp_path, monkeypatch):
+    """The old .normals was removed before the new .xyz was written: an interrupted write left the
+    old points without their normals (neither the old cloud, nor none, nor the new)."""
+    p, n = _cloud(50)
+    io.write_point_cloud(tmp_path / "a.xyz", p, n)
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(io, "atomic_write", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        io.write_point_cloud(tmp_path / "a.xyz", p + 1, overwrite=True)
+    monkeypatch.undo()
+    if (tmp_path / "a.xyz").exists():  # the old cloud, whole
+        got_p, got_n = io.read_point_cloud(tmp_path / "a.xyz")
+        np.testing.assert_array_equal(got_p.astype(np.float32), p)
+        np.testing.assert_array_equal(got_n, n)
+    io.write_point_cloud(tmp_path / "a.xyz", p, n, overwrite=True)
+    (tmp_path / "a.xyz").chmod(0o640)
+    io.write_point_cloud(tmp_path / "a.xyz", p + 1, overwrite=True)
+    got_p, got_n = io.read_point_cloud(tmp_path / "a.xyz")
+    np.testing.assert_array_equal(got_p.astype(np.float32), p + 1)
+    assert got_n is None and not (tmp_path / "a.normals").exists()
+    assert (tmp_path / "a.xyz").stat().st_mode & 0o777 == 0o640  # a replaced cloud keeps its mode
+
+
 def test_lists_crlf(tmp_path):
     io.write_list(tmp_path / "l.txt", ["a100k", "b100k_noise_white_1.00e-02"])
     assert (tmp_path / "l.txt").read_bytes() == b"a100k\r\nb100k_noise_white_1.00e-02\r\n"
