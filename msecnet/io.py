@@ -291,8 +291,11 @@ def _check_shape_arrays(name, values):
             raise ValueError(f"cloud {name!r}: {field} has {len(array)} rows but points has {len(points)}")
     if values["pidx"] is not None:
         pidx = np.asarray(values["pidx"])
-        if pidx.ndim != 1 or len(pidx) == 0 or not np.issubdtype(pidx.dtype, np.integer):
-            raise ValueError(f"cloud {name!r}: pidx must be a non-empty 1-D integer array, got {pidx.dtype} {pidx.shape}")
+        # whole numbers of any real dtype, as read_index_file reads them back
+        if (pidx.ndim != 1 or len(pidx) == 0 or pidx.dtype.kind not in "iuf"
+                or not np.array_equal(np.trunc(pidx), pidx)):
+            raise ValueError(f"cloud {name!r}: pidx must be a non-empty 1-D array of integer indices, got "
+                             f"{pidx.dtype} {pidx.shape}")
         if pidx.min() < 0 or pidx.max() >= len(points) or np.unique(pidx).size != pidx.size:
             raise ValueError(f"cloud {name!r}: pidx must be distinct 0-based indices below {len(points)}")
 

@@ -81,6 +81,18 @@ def test_pcpnet_shape_refuses_what_it_could_not_read_back(tmp_path, field, value
     assert os.listdir(tmp_path) == []
 
 
+def test_pcpnet_shape_takes_whole_number_indices_of_any_numeric_dtype(tmp_path):
+    """read_index_file reads a float index that is a whole number; the writer refused float arrays
+    (np.loadtxt of a .pidx gives float64) although they write and read back exactly."""
+    p, n = _cloud(10)
+    io.write_pcpnet_shape(tmp_path, "s", p, n, pidx=np.array([4.0, 0.0, 9.0]))
+    assert io.read_pcpnet_shape(tmp_path, "s").pidx.tolist() == [4, 0, 9]
+    for bad in (np.array([1.0, 2.5]), np.array([np.nan]), np.array([True, False])):
+        with pytest.raises(ValueError, match="cloud 't': pidx .*integer"):
+            io.write_pcpnet_shape(tmp_path, "t", p, n, pidx=bad)
+    assert not list(tmp_path.glob("t.*"))
+
+
 def test_writers_refuse_to_overwrite(tmp_path):
     p, _ = _cloud()
     io.write_point_cloud(tmp_path / "a.xyz", p)
