@@ -44,7 +44,7 @@ def knn(query, query_offsets, ref, ref_offsets, k):
     """kNN on packed segments: returns (idx (m, k) int64 global rows of `ref`, dist2 (m, k)).
 
     Under torch.compile the value checks (NaN/Inf, offset contents) are skipped so the graph has no
-    breaks; the kernels still check shapes, dtypes, devices and offsets."""
+    breaks; the kernels still check shapes, dtypes, devices and offsets (the CPU kernel NaN/Inf too)."""
     _check_k(k)
     if not torch.compiler.is_compiling():
         _check_pair(query, ref, dims=2, on_device=True)
