@@ -154,6 +154,7 @@ def test_the_default_weights_and_the_same_weights_by_name_share_a_stamp():
     from msecnet.pretrained import DEFAULT_NAME, load_pretrained
     default = evaluation._setting("msecnet", None, "cpu", False, {})
     assert default == evaluation._setting("msecnet", None, "cpu", False, {"model": load_pretrained(DEFAULT_NAME)})
+    assert default == evaluation._setting("msecnet", None, "cpu", False, {"model": None})  # estimate_normals' default
 
 
 def test_evaluate_command_resume_and_progress_lines(protocol_dir, tmp_path, capsys):

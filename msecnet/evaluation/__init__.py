@@ -107,7 +107,7 @@ def _setting(method, k, device, full_cloud, model_kwargs):
     from .. import __version__
     digest = hashlib.sha256(repr((__version__, method, k, torch.device(device).type if device else None,
                                   full_cloud)).encode())
-    if method == "msecnet" and "model" not in model_kwargs:
+    if method == "msecnet" and model_kwargs.get("model") is None:  # model=None: the default too
         from ..pretrained import load_pretrained
         model_kwargs = dict(model_kwargs, model=load_pretrained())
     for key, value in sorted(model_kwargs.items()):
