@@ -81,6 +81,18 @@ def test_pcpnet_shape_refuses_what_it_could_not_read_back(tmp_path, field, value
     assert os.listdir(tmp_path) == []
 
 
+def test_pcpnet_shape_takes_whole_number_indices_of_any_numeric_dtype(tmp_path):
+    """read_index_file reads a float index that is a whole number; the writer refused float arrays
+    (np.loadtxt of a .pidx gives float64) although they write and read back exactly."""
+    p, n = _cloud(10)
+    io.write_pcpnet_shape(tmp_path, "s", p, n, pidx=np.array([4.0, 0.0, 9.0]))
+    assert io.read_pcpnet_shape(tmp_path, "s").pidx.tolist() == [4, 0, 9]
+    for bad in (np.array([1.0, 2.5]), np.array([np.nan]), np.array([True, False])):
+        with pytest.raises(ValueError, match="cloud 't': pidx .*integer"):
+            io.write_pcpnet_shape(tmp_path, "t", p, n, pidx=bad)
+    assert not list(tmp_path.glob("t.*"))
+
+
 def test_writers_refuse_to_overwrite(tmp_path):
     p, _ = _cloud()
     io.write_point_cloud(tmp_path / "a.xyz", p)
@@ -114,6 +126,32 @@ def test_an_xyz_pair_is_written_whole_and_no_old_normals_pass_for_a_new_cloud(tm
         io.write_point_cloud(tmp_path / "a.xyz", p + 2, -n, overwrite=True)
     with pytest.raises(FileNotFoundError, match="no such file"):
         io.read_point_cloud(tmp_path / "a.xyz")
+
+
+def test_a_cloud_without_normals_replacing_a_pair_never_leaves_the_old_points_without_theirs(tmp_path, monkeypatch):
+    """The old .normals was removed before the new .xyz was written: an interrupted write left the
+    old points without their normals (neither the old cloud, nor none, nor the new)."""
+    p, n = _cloud(50)
+    io.write_point_cloud(tmp_path / "a.xyz", p, n)
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(io, "atomic_write", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        io.write_point_cloud(tmp_path / "a.xyz", p + 1, overwrite=True)
+    monkeypatch.undo()
+    if (tmp_path / "a.xyz").exists():  # the old cloud, whole
+        got_p, got_n = io.read_point_cloud(tmp_path / "a.xyz")
+        np.testing.assert_array_equal(got_p.astype(np.float32), p)
+        np.testing.assert_array_equal(got_n, n)
+    io.write_point_cloud(tmp_path / "a.xyz", p, n, overwrite=True)
+    (tmp_path / "a.xyz").chmod(0o640)
+    io.write_point_cloud(tmp_path / "a.xyz", p + 1, overwrite=True)
+    got_p, got_n = io.read_point_cloud(tmp_path / "a.xyz")
+    np.testing.assert_array_equal(got_p.astype(np.float32), p + 1)
+    assert got_n is None and not (tmp_path / "a.normals").exists()
+    assert (tmp_path / "a.xyz").stat().st_mode & 0o777 == 0o640  # a replaced cloud keeps its mode
 
 
 def test_lists_crlf(tmp_path):
