@@ -24,4 +24,7 @@ def test_predict_refuses_network_options_for_classical_methods(tmp_path, capsys)
         assert main(["predict", source, "--method", "pca", "-o", target, *option]) == 2
         assert f"{option[0]} only applies to --method msecnet" in capsys.readouterr().err
     assert not os.path.exists(target)
+    (tmp_path / "bad.xyz").write_text("not a cloud\n")  # refused before the cloud is read
+    assert main(["predict", str(tmp_path / "bad.xyz"), "--method", "jet", "-o", target, "--seed", "1"]) == 2
+    assert "--seed only applies to --method msecnet" in capsys.readouterr().err
     assert main(["predict", source, "--method", "pca", "-o", target]) == 0

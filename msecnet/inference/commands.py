@@ -15,14 +15,14 @@ from .merge import MERGES
 def run_predict(args):
     output = args.output or os.path.splitext(args.input)[0] + "_normals.ply"
     io.check_output(output, [args.input], args.overwrite, may_replace_inputs=True)  # before the long estimate
-    points, _ = io.read_point_cloud(args.input, with_normals=False)
-    options = model_kwargs(args)
     tuning = {"precision": args.precision, "batch_size": args.batch_size, "merge": args.merge, "seed": args.seed}
     given = {name: value for name, value in tuning.items() if value is not None}  # None: estimate_normals' default
+    if args.method != "msecnet" and given:  # before reading a large cloud
+        raise ValueError(f"--{next(iter(given)).replace('_', '-')} only applies to --method msecnet")
+    options = model_kwargs(args)
     if args.method == "msecnet":
         options.update(given)
-    elif given:
-        raise ValueError(f"--{next(iter(given)).replace('_', '-')} only applies to --method msecnet")
+    points, _ = io.read_point_cloud(args.input, with_normals=False)
     start = time.perf_counter()
     normals = predict_normals(points, args.method, args.k, default_device(args), **options)
     if args.oriented:
