@@ -567,7 +567,7 @@ def _load_numpy(path, ext):
 def read_point_cloud(path, use_cache=True, with_normals=True):
     """Read a cloud from .xyz/.txt/.pts (3 columns; columns 4-6 are normals when they are unit
     vectors), .ply, .npy ((n,3) or (n,6)) or .npz (arrays 'points' and optionally 'normals'). A
-    PCPNet-style sibling `.normals` file is used when the cloud itself has none. Returns (points
+    .xyz cloud's PCPNet-style sibling `.normals` file is read as its normals. Returns (points
     (n, 3) as precise as the file: float32, or float64 where float32 would round them; normals
     float32 (n, 3) or None, always None without `with_normals`)."""
     path = os.fspath(path)
@@ -597,7 +597,7 @@ def read_point_cloud(path, use_cache=True, with_normals=True):
     points = coordinate_dtype(points)
     if not with_normals:
         normals = None
-    elif normals is None:
+    elif normals is None and ext == ".xyz":  # PCPNet's layout; the other formats hold their own normals
         sibling = os.path.splitext(path)[0] + ".normals"
         if os.path.isfile(sibling):
             normals = _cached_text_array(sibling, 3, use_cache) if use_cache else read_text_array(sibling, 3)
@@ -607,7 +607,8 @@ def read_point_cloud(path, use_cache=True, with_normals=True):
 
 
 def output_paths(path):
-    """Every file `write_point_cloud(path, ..., normals)` creates: .xyz puts normals in a sibling .normals."""
+    """Every file `write_point_cloud(path, ..., normals)` creates or replaces: .xyz puts normals in a
+    sibling .normals (and removes an old one when written without)."""
     path = os.fspath(path)
     if os.path.splitext(path)[1].lower() == ".xyz":
         return [path, os.path.splitext(path)[0] + ".normals"]
@@ -638,9 +639,9 @@ def check_output(output, inputs, overwrite, may_replace_inputs=False, extensions
 def write_point_cloud(path, points, normals=None, overwrite=False):
     """Write a cloud in the format its extension names (.ply binary, .xyz/.txt/.pts text, .npy, .npz),
     coordinates as precise as given (float32 where it keeps them, else float64). Text formats put
-    normals in a PCPNet-style sibling `.normals` file for .xyz, in columns 4-6 else. A cloud written
-    without normals refuses (or, with `overwrite`, removes) a sibling `.normals` that would be read
-    back as its normals; replacing an .xyz pair, or a cloud whose old .normals goes, leaves the old
+    normals in a PCPNet-style sibling `.normals` file for .xyz, in columns 4-6 else. An .xyz written
+    without normals refuses (or, with `overwrite`, removes) the sibling `.normals` that would be read
+    back as its normals; replacing an .xyz pair, or an .xyz whose old .normals goes, leaves the old
     cloud, none, or the new when interrupted."""
     path = os.fspath(path)
     ext = os.path.splitext(path)[1].lower()
@@ -649,14 +650,14 @@ def write_point_cloud(path, points, normals=None, overwrite=False):
     points = coordinate_dtype(points)
     normals = None if normals is None else np.asarray(normals, dtype=np.float32)
     _check_cloud(path, points, normals)
-    # read_point_cloud takes a sibling .normals for the normals of a cloud that has none: the .xyz pair
-    # writes one, and a cloud written without normals must not find an old one there
+    # read_point_cloud takes an .xyz's sibling .normals for its normals: the pair writes one, and an
+    # .xyz written without normals must not find an old one there
     sibling = os.path.splitext(path)[0] + ".normals"
     pair = ext == ".xyz" and normals is not None
     if not overwrite:
-        for existing in [path, sibling] if pair or normals is None else [path]:
+        for existing in output_paths(path):
             _refuse_existing(existing)  # before writing any file
-    old_normals = overwrite and normals is None and os.path.isfile(sibling)
+    old_normals = overwrite and ext == ".xyz" and normals is None and os.path.isfile(sibling)
     cloud_mode = _file_mode(path)
     # the cloud goes first and comes back last: old, none, or new (never the old points without the
     # .normals removed below, nor the old points with the pair's new one)

@@ -107,9 +107,16 @@ def test_writers_refuse_to_overwrite(tmp_path):
 def test_an_xyz_pair_is_written_whole_and_no_old_normals_pass_for_a_new_cloud(tmp_path, monkeypatch):
     p, n = _cloud(50)
     io.write_point_cloud(tmp_path / "a.xyz", p, n)
-    # a cloud without normals over the pair: the old .normals must not be read back as its normals
-    with pytest.raises(FileExistsError, match=r"a.normals already exists"):
-        io.write_point_cloud(tmp_path / "a.ply", p)
+    # an .xyz without normals over the pair: the old .normals must not be read back as its normals
+    with pytest.raises(FileExistsError, match=r"a.xyz already exists"):
+        io.write_point_cloud(tmp_path / "a.xyz", p)
+    # other formats hold their own normals: a.xyz's sibling is neither read for them nor removed
+    io.write_point_cloud(tmp_path / "a.ply", p)
+    assert io.read_point_cloud(tmp_path / "a.ply")[1] is None
+    np.testing.assert_array_equal(io.read_point_cloud(tmp_path / "a.xyz")[1], n)
+    np.savetxt(tmp_path / "b.xyz", np.hstack([p, -n]))  # normals in the file win over a sibling's
+    np.savetxt(tmp_path / "b.normals", n)
+    np.testing.assert_allclose(io.read_point_cloud(tmp_path / "b.xyz")[1], -n, atol=1e-6)
     io.write_point_cloud(tmp_path / "a.xyz", p + 1, overwrite=True)
     assert io.read_point_cloud(tmp_path / "a.xyz")[1] is None and not (tmp_path / "a.normals").exists()
     # interrupted while replacing a pair: the old cloud or none, never old points with new normals
