@@ -20,6 +20,18 @@ def _cloud(n=500, seed=0):
     return p, (nrm / np.linalg.norm(nrm, axis=1, keepdims=True)).astype(np.float32)
 
 
+def _interrupt_writes_of(monkeypatch, suffix):
+    """Make io.atomic_write raise KeyboardInterrupt for files ending in `suffix` (a write cut short)."""
+    real = io.atomic_write
+
+    def interrupted(path, *args, **kwargs):
+        if str(path).endswith(suffix):
+            raise KeyboardInterrupt
+        real(path, *args, **kwargs)
+
+    monkeypatch.setattr(io, "atomic_write", interrupted)
+
+
 # ------------------------------------------------------------------------------------ PCPNet layout
 def test_pcpnet_shape_roundtrip_and_cache(tmp_path):
     p, n = _cloud()
@@ -51,14 +63,7 @@ def test_pcpnet_shape_is_written_whole_or_not_at_all(tmp_path, monkeypatch):
     io.write_pcpnet_shape(tmp_path, "s", p, n, overwrite=True)
     assert io.read_pcpnet_shape(tmp_path, "s").pidx is None
     # an interrupted write leaves the old cloud or none, never new points with old (or no) normals
-    real = io.atomic_write
-
-    def interrupted(path, *args, **kwargs):
-        if str(path).endswith(".normals"):
-            raise KeyboardInterrupt
-        real(path, *args, **kwargs)
-
-    monkeypatch.setattr(io, "atomic_write", interrupted)
+    _interrupt_writes_of(monkeypatch, ".normals")
     for folder, overwrite in ((tmp_path, True), (tmp_path / "new", False)):
         with pytest.raises(KeyboardInterrupt):
             io.write_pcpnet_shape(folder, "s", p + 1, n, overwrite=overwrite)
@@ -121,14 +126,7 @@ def test_an_xyz_pair_is_written_whole_and_no_old_normals_pass_for_a_new_cloud(tm
     assert io.read_point_cloud(tmp_path / "a.xyz")[1] is None and not (tmp_path / "a.normals").exists()
     # interrupted while replacing a pair: the old cloud or none, never old points with new normals
     io.write_point_cloud(tmp_path / "a.xyz", p, n, overwrite=True)
-    real = io.atomic_write
-
-    def interrupted(path, *args, **kwargs):
-        if str(path).endswith(".xyz"):
-            raise KeyboardInterrupt
-        real(path, *args, **kwargs)
-
-    monkeypatch.setattr(io, "atomic_write", interrupted)
+    _interrupt_writes_of(monkeypatch, ".xyz")
     with pytest.raises(KeyboardInterrupt):
         io.write_point_cloud(tmp_path / "a.xyz", p + 2, -n, overwrite=True)
     with pytest.raises(FileNotFoundError, match="no such file"):
@@ -140,11 +138,7 @@ def test_a_cloud_without_normals_replacing_a_pair_never_leaves_the_old_points_wi
     old points without their normals (neither the old cloud, nor none, nor the new)."""
     p, n = _cloud(50)
     io.write_point_cloud(tmp_path / "a.xyz", p, n)
-
-    def interrupted(*args, **kwargs):
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(io, "atomic_write", interrupted)
+    _interrupt_writes_of(monkeypatch, "")  # every write
     with pytest.raises(KeyboardInterrupt):
         io.write_point_cloud(tmp_path / "a.xyz", p + 1, overwrite=True)
     monkeypatch.undo()
