@@ -33,20 +33,19 @@ def register_fake(name):
     return wrap
 
 
-def register_autograd(name, backward, setup_context):
-    """torch.library.register_autograd for msecnet::name, whose backward kernel msecnet::name_backward
-    is not differentiable itself: a double backward through it raises instead of autograd's silent
-    None gradients (with only a deprecation warning)."""
-    if _LOAD_ERROR is None:
-        torch.library.register_autograd("msecnet::" + name, backward, setup_context=setup_context)
-        torch.library.register_autograd("msecnet::" + name + "_backward", _no_double_backward(name))
-
-
 def register_python_autograd(name, backward, setup_context):
     """torch.library.register_autograd for msecnet::name whose backward is written in PyTorch ops
     (so it is differentiable itself), skipped when the extension is not built."""
     if _LOAD_ERROR is None:
         torch.library.register_autograd("msecnet::" + name, backward, setup_context=setup_context)
+
+
+def register_autograd(name, backward, setup_context):
+    """`register_python_autograd` for msecnet::name, whose backward kernel msecnet::name_backward is
+    not differentiable itself: a double backward through it raises instead of autograd's silent
+    None gradients (with only a deprecation warning)."""
+    register_python_autograd(name, backward, setup_context)
+    register_python_autograd(name + "_backward", _no_double_backward(name), None)
 
 
 def _no_double_backward(name):
