@@ -548,7 +548,7 @@ def _normal_columns(path, table):
     return None
 
 
-def _load_numpy(path, ext):
+def load_numpy(path, ext):
     """The table of a .npy file or the (points, normals) arrays of a .npz, or a CloudFormatError."""
     try:
         if ext == ".npy":
@@ -583,13 +583,13 @@ def read_point_cloud(path, use_cache=True, with_normals=True):
     elif ext == ".ply":
         points, normals = _ply_vertex_arrays(path, read_ply(path))
     elif ext == ".npy":
-        table = _load_numpy(path, ext)
+        table = load_numpy(path, ext)
         if table.ndim != 2 or table.shape[1] not in (3, 6) or table.dtype.kind not in "fiu":
             raise CloudFormatError(f"{path}: a .npy cloud must be a numeric array of shape (n, 3) or (n, 6), "
                                    f"got {table.dtype} {table.shape}")
         points, normals = table[:, :3], (_normal_columns(path, table) if with_normals else None)
     elif ext == ".npz":
-        points, normals = _load_numpy(path, ext)
+        points, normals = load_numpy(path, ext)
         if points.dtype.kind not in "fiu" or (normals is not None and normals.dtype.kind not in "fiu"):
             raise CloudFormatError(f"{path}: 'points' and 'normals' must be numeric arrays")
     else:

@@ -4,7 +4,7 @@ import time
 
 import numpy as np
 
-from msecnet.io import CLOUD_EXTENSIONS, _load_numpy, check_output, read_point_cloud, read_text_array, write_point_cloud
+from msecnet.io import CLOUD_EXTENSIONS, check_output, load_numpy, read_point_cloud, read_text_array, write_point_cloud
 
 from ..utils import positive_int
 from .orient import orient_normals
@@ -68,7 +68,7 @@ def read_normals(path, num_points):
     """Normals from a cloud file that has them or from a plain table of 3 columns (.normals, or the
     (n, 3) .npy array that numpy.save writes)."""
     ext = os.path.splitext(path)[1].lower()
-    table = _load_numpy(path, ext) if ext == ".npy" and os.path.isfile(path) else None
+    table = load_numpy(path, ext) if ext == ".npy" and os.path.isfile(path) else None
     if table is not None and table.ndim == 2 and table.shape[1] == 3 and table.dtype.kind in "fiu":
         normals = table
     elif ext in (".ply", ".npy", ".npz"):
