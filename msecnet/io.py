@@ -549,17 +549,14 @@ def _normal_columns(path, table):
 
 
 def load_numpy(path, ext):
-    """The table of a .npy file or the (points, normals) arrays of a .npz, or a CloudFormatError."""
+    """The table of a .npy file, or the (points, normals) arrays of a .npz (None where absent), or a
+    CloudFormatError."""
     try:
         if ext == ".npy":
             return np.load(path, allow_pickle=False)
         with np.load(path, allow_pickle=False) as z:
-            if "points" not in z:
-                raise CloudFormatError(f"{path}: a .npz cloud needs an array named 'points' (has {', '.join(z.files)})")
-            return z["points"], (z["normals"] if "normals" in z else None)
+            return tuple(z[name] if name in z else None for name in ("points", "normals"))
     except (EOFError, ValueError, OSError, zipfile.BadZipFile) as e:
-        if isinstance(e, CloudFormatError):
-            raise
         raise CloudFormatError(f"{path}: not a readable {ext} array file ({e}); save the cloud with numpy.save "
                                "/ numpy.savez as a numeric array") from None
 
@@ -590,6 +587,9 @@ def read_point_cloud(path, use_cache=True, with_normals=True):
         points, normals = table[:, :3], (_normal_columns(path, table) if with_normals else None)
     elif ext == ".npz":
         points, normals = load_numpy(path, ext)
+        if points is None:
+            raise CloudFormatError(f"{path}: a .npz cloud needs an array named 'points'; save it with "
+                                   "numpy.savez(path, points=..., normals=...)")
         if points.dtype.kind not in "fiu" or (normals is not None and normals.dtype.kind not in "fiu"):
             raise CloudFormatError(f"{path}: 'points' and 'normals' must be numeric arrays")
     else:

@@ -348,6 +348,9 @@ def test_corrupt_files_name_the_problem(tmp_path):
     np.save(tmp_path / "text.npy", np.array([["a", "b", "c"]]))
     with pytest.raises(io.CloudFormatError, match="numeric array"):
         io.read_point_cloud(tmp_path / "text.npy")
+    np.savez(tmp_path / "no_points.npz", xyz=np.zeros((2, 3)))
+    with pytest.raises(io.CloudFormatError, match="needs an array named 'points'"):
+        io.read_point_cloud(tmp_path / "no_points.npz")
     with pytest.raises(FileNotFoundError, match="is a folder"):
         io.read_point_cloud(tmp_path)
 

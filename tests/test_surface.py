@@ -346,16 +346,19 @@ def test_cli_orient_writes_unit_normals(tmp_path):
     np.testing.assert_allclose(oriented, outward, atol=1e-6)
 
 
-def test_cli_normals_from_a_numpy_array(tmp_path):
-    """--normals normals.npy holding the (n, 3) array that numpy.save writes was read as a cloud
-    without normals ("normals.npy holds no normals")."""
+@pytest.mark.parametrize("ext", [".npy", ".npz"])
+def test_cli_normals_from_a_numpy_array(tmp_path, ext):
+    """--normals normals.npy holding the (n, 3) array that numpy.save writes, or a .npz holding only
+    an array 'normals', was read as a cloud without normals ("holds no normals", "needs an array
+    named 'points'")."""
     rng = np.random.default_rng(8)
     points, outward = sphere(300, rng)
     write_point_cloud(tmp_path / "cloud.xyz", points)
-    np.save(tmp_path / "normals.npy", random_flips(outward, rng).astype(np.float32))
+    flipped = random_flips(outward, rng).astype(np.float32)
+    normals = tmp_path / f"normals{ext}"
+    np.save(normals, flipped) if ext == ".npy" else np.savez(normals, normals=flipped)
     out = tmp_path / "oriented.ply"
-    assert cli.main(["orient", str(tmp_path / "cloud.xyz"), "--normals", str(tmp_path / "normals.npy"),
-                     "-o", str(out)]) == 0
+    assert cli.main(["orient", str(tmp_path / "cloud.xyz"), "--normals", str(normals), "-o", str(out)]) == 0
     np.testing.assert_allclose(read_point_cloud(out)[1], outward, atol=1e-6)
     np.save(tmp_path / "short.npy", outward[:-1])
     assert cli.main(["orient", str(tmp_path / "cloud.xyz"), "--normals", str(tmp_path / "short.npy"),

@@ -65,10 +65,12 @@ def _cloud_arguments(p, k_help="neighbours per point in the orientation graph (d
 
 
 def read_normals(path, num_points):
-    """Normals from a cloud file that has them or from a plain table of 3 columns (.normals, or the
-    (n, 3) .npy array that numpy.save writes)."""
+    """Normals from a cloud file that has them or from a plain table of 3 columns (.normals, the
+    (n, 3) .npy array that numpy.save writes, or a .npz holding an array 'normals' alone)."""
     ext = os.path.splitext(path)[1].lower()
-    table = load_numpy(path, ext) if ext == ".npy" and os.path.isfile(path) else None
+    table = None
+    if ext in (".npy", ".npz") and os.path.isfile(path):
+        table = load_numpy(path, ext) if ext == ".npy" else load_numpy(path, ext)[1]
     if table is not None and table.ndim == 2 and table.shape[1] == 3 and table.dtype.kind in "fiu":
         normals = table
     elif ext in (".ply", ".npy", ".npz"):
