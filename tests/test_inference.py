@@ -235,7 +235,7 @@ def test_pipelined_stages_equal_their_plain_composition(model, cloud):
     stages one after the other (cover, patches by a fresh search, forward, merge) bit for bit."""
     from msecnet.inference.estimate import normalised
     from msecnet.patches import extract_patches
-    xyz, inverse = distinct_points(normalised(torch.from_numpy(cloud), "cpu"))
+    xyz, inverse, _ = distinct_points(normalised(torch.from_numpy(cloud), "cpu"))
     merger = NormalMerger(xyz.shape[0], "cpu")
     with torch.inference_mode():
         patches = extract_patches(xyz, patch_cover(xyz, PATCH, seed=2), k=PATCH)
@@ -436,13 +436,15 @@ def test_distinct_points_keep_the_first_copies_in_order():
     gen = torch.Generator().manual_seed(7)
     xyz = torch.randint(-2, 3, (401, 3), generator=gen).float() / 2  # signed: the sign bit reaches the key
     xyz[11] = -0.0  # equal to +0.0, so a duplicate of any origin row
-    distinct, inverse = distinct_points(xyz)
+    distinct, inverse, first_rows = distinct_points(xyz)
     _, first = np.unique((xyz + 0.0).numpy(), axis=0, return_index=True)
     torch.testing.assert_close(distinct, xyz[np.sort(first)] + 0.0, rtol=0, atol=0)
     torch.testing.assert_close(distinct[inverse], xyz + 0.0, rtol=0, atol=0)
+    assert torch.equal(first_rows, torch.from_numpy(np.sort(first)))
     unique = torch.rand(300, 3, generator=gen)
-    distinct, inverse = distinct_points(unique)
+    distinct, inverse, first_rows = distinct_points(unique)
     assert torch.equal(distinct, unique) and torch.equal(inverse, torch.arange(300))
+    assert torch.equal(first_rows, torch.arange(300))
 
 
 def test_a_cluster_of_coincident_points_costs_no_extra_patches(numpy_normals, model, cloud):

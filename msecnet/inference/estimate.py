@@ -95,7 +95,7 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
         model = model.to(device)
     stage = _StageTimer(timings, device)
 
-    xyz, inverse = distinct_points(normalised(tensor, device))
+    xyz, inverse, _ = distinct_points(normalised(tensor, device))
     _check_count(tensor.shape[0], xyz.shape[0], patch_size)
 
     was_training = model.training
@@ -252,7 +252,8 @@ def _distinct_median(xyz):
 
 
 def distinct_points(xyz):
-    """(the distinct rows of float32 `xyz` in their first copy's order, each row's index among them).
+    """(the distinct rows of float32 `xyz` in their first copy's order, each row's index among them,
+    the rows of those first copies).
     Exact duplicates carry no geometry, and the kNN breaks distance ties by index, so a patch around
     a cluster of coincident points (scanners store missing returns as the origin) holds only the
     cluster's first 700 copies: every other copy would need a patch of its own (3 000 copies at one
@@ -271,7 +272,8 @@ def distinct_points(xyz):
     copy_of[order] = first[starts.cumsum(0) - 1]
     kept = torch.zeros(n, dtype=torch.bool, device=xyz.device)
     kept[first] = True
-    return xyz[kept], (kept.cumsum(0) - 1)[copy_of]
+    first_rows = kept.nonzero().squeeze(1)  # the one host sync that xyz[kept] would make
+    return xyz[first_rows], (kept.cumsum(0) - 1)[copy_of], first_rows
 
 
 def _as_tensor(points):

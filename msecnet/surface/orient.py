@@ -156,15 +156,11 @@ def _knn_rows(query, k):
     own and a sign of its own. Each row holds the point's first copy (distance 0), linking the copies."""
     if not isinstance(k, (int, np.integer)) or k < 1:
         raise ValueError(f"k must be a positive integer, got {k!r}")
-    distinct, copy_of = distinct_points(query)
-    n, m = query.shape[0], distinct.shape[0]
+    distinct, copy_of, first_rows = distinct_points(query)
+    m = distinct.shape[0]
     offsets = torch.tensor([m], dtype=torch.int32, device=query.device)
     idx, _ = knn(distinct, offsets, distinct, offsets, min(int(k) + 1, m))  # +1: the point itself
-    if m == n:  # no duplicates: distinct_points kept every row in place
-        return idx.cpu().numpy()
-    first = torch.full((m,), n, device=query.device).scatter_reduce_(
-        0, copy_of, torch.arange(n, device=query.device), reduce="amin")
-    return first[idx[copy_of]].cpu().numpy()
+    return first_rows[idx[copy_of]].cpu().numpy()
 
 
 def _as_numpy(name, array):
