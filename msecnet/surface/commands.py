@@ -149,9 +149,9 @@ def run_render(args):
         points, normals = _read_cloud_with_normals(args)
         if args.ground_truth:
             reference = read_normals(args.ground_truth, len(points))
+            scale = {} if args.max_error is None else {"vmax": args.max_error}  # None: render_error's default
             rmse = render.render_error(args.output, points, normals, reference, oriented=args.oriented_error,
-                                       title=args.title, up=args.up,
-                                       vmax=60.0 if args.max_error is None else args.max_error)
+                                       title=args.title, up=args.up, **scale)
             print(f"angle error RMSE {rmse:.2f} degrees")
         else:
             render.render_normals(args.output, points, normals, title=args.title, up=args.up)
