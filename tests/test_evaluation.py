@@ -152,9 +152,24 @@ def test_the_kept_scores_are_stamped_with_the_weights():
 
 def test_the_default_weights_and_the_same_weights_by_name_share_a_stamp():
     from msecnet.pretrained import DEFAULT_NAME, load_pretrained
-    default = evaluation._setting("msecnet", None, "cpu", False, {})
+    default = evaluation._setting("msecnet", None, "cpu", False, {"model": load_pretrained()})
     assert default == evaluation._setting("msecnet", None, "cpu", False, {"model": load_pretrained(DEFAULT_NAME)})
-    assert default == evaluation._setting("msecnet", None, "cpu", False, {"model": None})  # estimate_normals' default
+
+
+def test_evaluate_loads_the_default_weights_once_for_all_clouds(protocol_dir, monkeypatch):
+    import msecnet.pretrained
+    root, names = protocol_dir
+    loaded, models = [], []
+    real_load = msecnet.pretrained.load_pretrained
+    monkeypatch.setattr(msecnet.pretrained, "load_pretrained", lambda *a, **kw: loaded.append(1) or real_load(*a, **kw))
+
+    def fake_predict(points, method, k=None, device=None, query_idx=None, model=None):
+        models.append(model)
+        return np.tile(np.float32([0, 0, 1]), (len(points) if query_idx is None else len(query_idx), 1))
+    monkeypatch.setattr(evaluation, "predict_normals", fake_predict)
+    evaluation.evaluate(root, ["testset_no_noise"], method="msecnet", show_progress=False)
+    assert len(models) == len(names["testset_no_noise"]) > 1
+    assert len(loaded) == 1 and all(m is models[0] for m in models)
 
 
 def test_evaluate_command_resume_and_progress_lines(protocol_dir, tmp_path, capsys):

@@ -107,9 +107,6 @@ def _setting(method, k, device, full_cloud, model_kwargs):
     from .. import __version__
     digest = hashlib.sha256(repr((__version__, method, k, torch.device(device).type if device else None,
                                   full_cloud)).encode())
-    if method == "msecnet" and model_kwargs.get("model") is None:  # model=None: the default too
-        from ..pretrained import load_pretrained
-        model_kwargs = dict(model_kwargs, model=load_pretrained())
     for key, value in sorted(model_kwargs.items()):
         if isinstance(value, torch.nn.Module):
             for tensor_name, tensor in value.state_dict().items():
@@ -182,6 +179,9 @@ def evaluate(data_dir, lists=None, method="pca", k=None, device=None, show_progr
     and cloud files is taken instead of scoring that cloud again (an interrupted run resumes)."""
     from ..utils import progress
     plan = resolve_lists(data_dir, lists)
+    if method == "msecnet" and model_kwargs.get("model") is None:  # the default, loaded once, not once a cloud
+        from ..pretrained import load_pretrained
+        model_kwargs = dict(model_kwargs, model=load_pretrained())
     shapes, per_point, skipped = {}, {}, {}
     names = list(dict.fromkeys(n for clouds in plan.values() for n in clouds))
     setting = _setting(method, k, device, full_cloud, model_kwargs) if done_dir else None
