@@ -191,21 +191,23 @@ def _cache_path(path):
     return path + ".npy"
 
 
-def _cached_text_array(path, ncols, use_cache):
-    """PCPNet's convention: a text file `F` is cached as float32 `F.npy` next to it. The cache takes
-    its text file's modification time and counts only while the two agree (an older file copied over
-    the text with `cp -p` or `rsync -a` must not be served from the cache); a read-only folder just
-    means no cache."""
+def _cached_text_array(path, ncols, use_cache, coordinates=False):
+    """PCPNet's convention: a text file `F` is cached as float32 `F.npy` next to it (`coordinates`:
+    float64 where float32 would round them, see `coordinate_dtype`). The cache takes its text file's
+    modification time and counts only while the two agree (an older file copied over the text with
+    `cp -p` or `rsync -a` must not be served from the cache); a read-only folder just means no cache."""
+    dtypes = (np.float32, np.float64) if coordinates else (np.float32,)
     cache = _cache_path(path)
     source = os.stat(path)
     if use_cache and os.path.isfile(cache) and os.stat(cache).st_mtime_ns == source.st_mtime_ns:
         try:
             data = np.load(cache, allow_pickle=False)
-            if data.ndim == 2 and data.shape[1] == ncols and data.dtype == np.float32:
+            if data.ndim == 2 and data.shape[1] == ncols and data.dtype in dtypes:
                 return data
         except (OSError, ValueError):
             pass
-    data = read_text_array(path, ncols=ncols, dtype=np.float32)
+    data = read_text_array(path, ncols=ncols, dtype=dtypes[-1])
+    data = coordinate_dtype(data) if coordinates else data
     if use_cache:
         try:
             atomic_write(cache, lambda f: np.save(f, data), overwrite=True)
@@ -216,7 +218,8 @@ def _cached_text_array(path, ncols, use_cache):
 
 
 class PCPNetShape:
-    """One cloud in the PCPNet layout: points (n, 3) float32 and, where the files exist, normals
+    """One cloud in the PCPNet layout: points (n, 3) float32 (float64 where float32 would round
+    them) and, where the files exist, normals
     (n, 3), curvatures (n, 2) and evaluation indices pidx (int64)."""
 
     def __init__(self, name, points, normals=None, curv=None, pidx=None):
@@ -237,7 +240,7 @@ def read_pcpnet_shape(folder, name, use_cache=True, fields=("normals", "curv", "
     xyz = pcpnet_file(folder, name, "points")
     if not os.path.isfile(xyz):
         raise FileNotFoundError(f"{xyz}: no such file (cloud {name!r} in {folder})")
-    points = _cached_text_array(xyz, 3, use_cache)
+    points = _cached_text_array(xyz, 3, use_cache, coordinates=True)
     extra = {}
     for field in fields:
         path = pcpnet_file(folder, name, field)

@@ -42,7 +42,9 @@ def test_pcpnet_shape_roundtrip_and_cache(tmp_path):
     np.testing.assert_allclose(shape.points, p, atol=1e-6)
     np.testing.assert_allclose(shape.normals, n, atol=1e-6)
     np.testing.assert_allclose(shape.curv, curv, atol=1e-6)
-    assert shape.points.dtype == np.float32 and shape.pidx.tolist() == [4, 0, 99, 250]
+    assert shape.pidx.tolist() == [4, 0, 99, 250]
+    # decimal text is not float32 exactly: the points come as read_point_cloud gives them
+    assert shape.points.dtype == io.read_point_cloud(tmp_path / "s.xyz")[0].dtype
     cache = tmp_path / "s.xyz.npy"
     assert cache.is_file()
     np.testing.assert_array_equal(np.load(cache), shape.points)
@@ -50,6 +52,14 @@ def test_pcpnet_shape_roundtrip_and_cache(tmp_path):
     io.write_pcpnet_shape(tmp_path, "s", p + 1, overwrite=True)
     os.utime(tmp_path / "s.xyz", (os.path.getmtime(cache) + 10,) * 2)
     np.testing.assert_allclose(io.read_pcpnet_shape(tmp_path, "s").points, p + 1, atol=1e-6)
+
+
+def test_pcpnet_shape_keeps_georeferenced_coordinates(tmp_path):
+    p, n = _cloud()
+    utm = p + [5e5, 5e6, 100.0]  # float32 would round these to half a metre
+    io.write_pcpnet_shape(tmp_path, "s", utm, n)
+    for _ in range(2):  # from the text, then from its cache
+        np.testing.assert_allclose(io.read_pcpnet_shape(tmp_path, "s").points, utm, rtol=0, atol=1e-6)
 
 
 def test_pcpnet_shape_is_written_whole_or_not_at_all(tmp_path, monkeypatch):
