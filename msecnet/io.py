@@ -634,9 +634,24 @@ def check_output(output, inputs, overwrite, may_replace_inputs=False, extensions
                                   "another output" + (", or pass --overwrite to replace it" if may_replace_inputs else ""))
         if os.path.exists(path) and not overwrite:
             raise FileExistsError(f"{path} already exists; choose another output or pass --overwrite")
-    folder = os.path.dirname(os.path.abspath(output))
-    if os.path.isdir(folder) and not os.access(folder, os.W_OK):
-        raise PermissionError(f"{folder}: no permission to write the output there; choose another folder")
+    check_can_write(output)
+
+
+def check_can_write(path):
+    """Refuse, before any work, a `path` whose folder cannot take a new file: its nearest existing
+    folder (atomic_write makes the missing ones) is a file, or creating a file there fails. That is
+    tried with a temporary file, since permission bits do not tell (root, read-only mounts, /proc)."""
+    folder = os.path.dirname(os.path.abspath(path))
+    while not os.path.exists(folder):
+        folder = os.path.dirname(folder)
+    if not os.path.isdir(folder):
+        raise NotADirectoryError(f"{folder} is a file, not a folder; choose another path than {path}")
+    try:
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as e:
+        raise PermissionError(f"{folder}: cannot write {os.path.basename(path)} there ({e.strerror}); "
+                              "choose another folder") from None
 
 
 def write_point_cloud(path, points, normals=None, overwrite=False):

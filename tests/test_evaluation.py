@@ -263,6 +263,8 @@ def test_evaluate_refuses_unusable_output_paths_before_scoring(protocol_dir, tmp
     assert f"--json {tmp_path / 'r.json'} is a folder; name the results file" in capsys.readouterr().err
     assert main(base + ["--out", str(tmp_path / "out")]) == 2
     assert f"--out {tmp_path / 'out'} is a file; name a folder for the report" in capsys.readouterr().err
+    assert main(base + ["--json", str(tmp_path / "out" / "r.json")]) == 2  # a file where a folder should be
+    assert f"{tmp_path / 'out'} is a file, not a folder" in capsys.readouterr().err
     assert scored == []
 
 

@@ -392,6 +392,13 @@ def test_check_output_guards_every_file_a_writer_makes(tmp_path):
     (tmp_path / "d.ply").mkdir()
     with pytest.raises(IsADirectoryError, match="is a folder"):
         io.check_output(str(tmp_path / "d.ply"), inputs, overwrite=True)
+    # found before the work, not by the writer after it (they failed with a raw errno on a temp file)
+    with pytest.raises(NotADirectoryError, match=r"a\.ply is a file, not a folder"):
+        io.check_output(str(tmp_path / "a.ply" / "new" / "b.ply"), inputs, overwrite=True)
+    io.check_output(str(tmp_path / "new" / "deeper" / "b.ply"), inputs, overwrite=False)  # writers make folders
+    if os.path.isdir("/proc/self"):  # a folder that takes no new files, whoever asks (root too)
+        with pytest.raises(PermissionError, match="/proc: cannot write b.ply there"):
+            io.check_output("/proc/b.ply", inputs, overwrite=False)
 
 
 def test_a_stale_cache_is_not_served(tmp_path):

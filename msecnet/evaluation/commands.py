@@ -2,6 +2,7 @@
 `msecnet predict` (msecnet.inference.commands) shares; both go through `predict_normals`."""
 import os
 
+from .. import io
 from ..utils import device_name, positive_int
 from . import METHODS, evaluate
 
@@ -55,6 +56,8 @@ def run_evaluate(args):
         raise ValueError(f"--json {args.json} is a folder; name the results file, e.g. {args.json}/results.json")
     if args.out and os.path.exists(args.out) and not os.path.isdir(args.out):
         raise ValueError(f"--out {args.out} is a file; name a folder for the report (it is created if missing)")
+    for path in ([args.json] if args.json else []) + ([os.path.join(args.out, "report.md")] if args.out else []):
+        io.check_can_write(path)
     done_dir = os.path.join(args.out, "clouds") if args.out else None  # each cloud's score, as it is done
     results, per_point = evaluate(args.data_dir, args.list, args.method, k, default_device(args),
                                   done_dir=done_dir, reuse=args.resume, **model_kwargs(args))
