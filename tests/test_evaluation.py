@@ -268,6 +268,23 @@ def test_evaluate_refuses_unusable_output_paths_before_scoring(protocol_dir, tmp
     assert scored == []
 
 
+def test_a_broken_cloud_is_skipped_with_its_reason_and_the_others_are_scored(protocol_dir, tmp_path):
+    # one zero-filled .normals used to stop the whole run after the estimate, naming no cloud
+    root, names = protocol_dir
+    folder = tmp_path / "data"
+    shutil.copytree(root, folder)
+    zeroed, short = names["testset_no_noise"][0], names["testset_med_noise"][1]
+    np.savetxt(folder / f"{zeroed}.normals", np.zeros((len(np.loadtxt(folder / f"{zeroed}.xyz")), 3)))
+    np.savetxt(folder / f"{short}.normals", [[0, 0, 1]])
+    results, _ = evaluation.evaluate(str(folder), ["testset_no_noise", "testset_med_noise"], method="pca",
+                                     show_progress=False)
+    clean, noisy = results["lists"]["testset_no_noise"], results["lists"]["testset_med_noise"]
+    assert "ground-truth normals of zero length or NaN/Inf" in clean["skipped"][zeroed]
+    assert noisy["skipped"][short].startswith("unreadable: ") and f"{short}.normals" in noisy["skipped"][short]
+    assert clean["clouds"] == names["testset_no_noise"][1:] and clean["mean_rmse"] > 0
+    assert noisy["clouds"] == names["testset_med_noise"][:1] and noisy["mean_rmse"] > 0
+
+
 def test_a_list_of_missing_clouds_is_reported_as_missing(protocol_dir, tmp_path, capsys):
     # it used to say that none of the listed clouds "has ground-truth normals"
     root, _ = protocol_dir

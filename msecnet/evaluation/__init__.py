@@ -196,8 +196,16 @@ def evaluate(data_dir, lists=None, method="pca", k=None, device=None, show_progr
             except FileNotFoundError as exc:
                 skipped[name] = f"missing: {exc}"
                 continue
+            except io.CloudFormatError as exc:  # one broken cloud does not stop the run; the report names it
+                skipped[name] = f"unreadable: {exc}"
+                continue
             if normals is None:
                 skipped[name] = "no ground-truth normals"
+                continue
+            truth = np.abs(normals if pidx is None else normals[pidx]).sum(1)
+            unusable = int((~np.isfinite(truth) | (truth == 0)).sum())
+            if unusable:  # checked before the estimate, which may take minutes
+                skipped[name] = f"{unusable} ground-truth normals of zero length or NaN/Inf"
                 continue
             result, errors, query = evaluate_cloud(points, normals, pidx, method, k, device, full_cloud,
                                                    **model_kwargs)
