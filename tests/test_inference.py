@@ -603,6 +603,8 @@ def test_odd_keyword_values_get_clear_errors(numpy_normals, model, cloud):
         estimate_normals(cloud, **run, viewpoint=(0.0, 0.0, 5.0))  # would come back unoriented, silently
     with pytest.raises(TypeError, match=r"model must be an MSECNet .*load_pretrained\(name\).*, got str"):
         estimate_normals(cloud, **{**run, "model": "msecnet-d512-suite"})
+    with pytest.raises(TypeError, match=r"model must be an MSECNet .*, got Linear"):  # it ran and gave garbage
+        estimate_normals(cloud, **{**run, "model": torch.nn.Linear(3, 3)})
     # numpy integers are integers (as for ops.knn's k)
     normals = estimate_normals(cloud, **{**run, "patch_size": np.int64(PATCH)}, batch_size=np.int64(16),
                                seed=np.int64(0))

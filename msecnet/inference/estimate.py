@@ -15,6 +15,7 @@ import time
 import numpy as np
 import torch
 
+from ..model import MSECNet
 from ..ops import _backend
 from ..patches import PATCH_SIZE, Patches, patches_from_neighbourhoods
 from ..utils import progress as progress_bar
@@ -68,7 +69,7 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
     timings: optional dict that receives seconds per stage ("cover", "patches", "forward",
         "merge"), with device synchronisation between stages (for benchmarks; slightly slower).
     """
-    if model is not None and not isinstance(model, torch.nn.Module):
+    if model is not None and not isinstance(model, MSECNet):  # any other Module would give garbage, silently
         raise TypeError(f"model must be an MSECNet (msecnet.load_pretrained(name) loads shipped weights by name), "
                         f"got {type(model).__name__}")
     _check_positive(patch_size=patch_size)
