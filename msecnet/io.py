@@ -551,14 +551,23 @@ def _normal_columns(path, table):
     return None
 
 
+_NUMPY_MAGIC = {".npy": b"\x93NUMPY", ".npz": b"PK"}
+
+
 def load_numpy(path, ext):
     """The table of a .npy file, or the (points, normals) arrays of a .npz (None where absent), or a
     CloudFormatError."""
     try:
+        with open(path, "rb") as f:  # numpy takes any other file for pickled data, and says that
+            if not f.read(6).startswith(_NUMPY_MAGIC[ext]):
+                raise CloudFormatError(f"{path}: not a {ext} file (numpy.save{'z' if ext == '.npz' else ''} writes "
+                                       "those); name a text table .xyz or .txt")
         if ext == ".npy":
             return np.load(path, allow_pickle=False)
         with np.load(path, allow_pickle=False) as z:
             return tuple(z[name] if name in z else None for name in ("points", "normals"))
+    except CloudFormatError:
+        raise
     except (EOFError, ValueError, OSError, zipfile.BadZipFile) as e:
         raise CloudFormatError(f"{path}: not a readable {ext} array file ({e}); save the cloud with numpy.save "
                                "/ numpy.savez as a numeric array") from None

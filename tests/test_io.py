@@ -351,9 +351,12 @@ def test_corrupt_files_name_the_problem(tmp_path):
     (tmp_path / "list.ply").write_bytes(lists + np.zeros(3, "<f4").tobytes() + bytes([5]))
     with pytest.raises(io.CloudFormatError, match="ends in record 0 of element 'vertex'"):
         io.read_point_cloud(tmp_path / "list.ply")
-    for name, data in (("empty.npy", b""), ("empty.npz", b""), ("cut.npz", b"PK\x03\x04abc")):
+    # a text table named .npy used to be called "pickled data" (numpy's word for any non-.npy file)
+    for name, data, said in (("empty.npy", b"", r"not a \.npy file"), ("text.npz", b"1 2 3\n", r"not a \.npz file"),
+                             ("text.npy", b"1 2 3\n", r"not a \.npy file \(numpy\.save writes those\); name a text"),
+                             ("cut.npz", b"PK\x03\x04abc", "not a readable")):
         (tmp_path / name).write_bytes(data)
-        with pytest.raises(io.CloudFormatError, match="not a readable"):
+        with pytest.raises(io.CloudFormatError, match=said):
             io.read_point_cloud(tmp_path / name)
     np.save(tmp_path / "text.npy", np.array([["a", "b", "c"]]))
     with pytest.raises(io.CloudFormatError, match="numeric array"):
