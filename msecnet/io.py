@@ -546,8 +546,11 @@ def _normal_columns(path, table):
     lengths = np.linalg.norm(table[:, 3:6], axis=1)
     if np.isfinite(lengths).all() and np.abs(lengths - 1).max() <= 0.1:
         return table[:, 3:6]
-    warnings.warn(f"{path}: columns 4-6 are not unit vectors (lengths {np.nanmin(lengths):.3g} to "
-                  f"{np.nanmax(lengths):.3g}), so they are not read as normals", stacklevel=3)
+    bad = int((~np.isfinite(lengths)).sum())
+    finite = lengths[np.isfinite(lengths)]
+    spread = f"lengths {finite.min():.3g} to {finite.max():.3g}" if len(finite) else "no finite lengths"
+    warnings.warn(f"{path}: columns 4-6 are not unit vectors ({spread}" + (f"; {bad} rows hold NaN/Inf" if bad else "")
+                  + "), so they are not read as normals", stacklevel=3)
     return None
 
 

@@ -299,6 +299,9 @@ def test_colour_columns_are_not_normals(tmp_path):
     with pytest.raises(io.CloudFormatError, match=r"nan\.npz: point 7 has NaN or Inf normal"):
         io.read_point_cloud(tmp_path / "nan.npz")
     assert io.read_point_cloud(tmp_path / "nan.npz", with_normals=False)[1] is None
+    np.save(tmp_path / "nan.npy", np.concatenate([p, nan], 1))  # it said "lengths 1 to 1"
+    with pytest.warns(UserWarning, match=r"not unit vectors \(lengths 1 to 1; 1 rows hold NaN/Inf\)"):
+        assert io.read_point_cloud(tmp_path / "nan.npy")[1] is None
 
 
 def test_leica_pts_and_hints_for_csv_and_headers(tmp_path):
