@@ -28,3 +28,29 @@ def test_predict_refuses_network_options_for_classical_methods(tmp_path, capsys)
     assert main(["predict", str(tmp_path / "bad.xyz"), "--method", "jet", "-o", target, "--seed", "1"]) == 2
     assert "--seed only applies to --method msecnet" in capsys.readouterr().err
     assert main(["predict", source, "--method", "pca", "-o", target]) == 0
+
+
+def test_warnings_and_interrupts_are_one_line(tmp_path, capsys, monkeypatch):
+    # warnings printed Python's "file:line: UserWarning:" and the source line; Ctrl-C a traceback
+    points = np.random.default_rng(0).normal(size=(100, 3))
+    np.savetxt(tmp_path / "rgb.txt", np.concatenate([points, np.full((100, 3), 128)], 1))
+    assert main(["orient", str(tmp_path / "rgb.txt"), "-o", str(tmp_path / "o.ply")]) == 2  # no normals in it
+    err = capsys.readouterr().err
+    assert err.startswith("msecnet orient: warning: ") and "columns 4-6 are not unit vectors" in err
+    assert "UserWarning" not in err and "read_point_cloud(" not in err
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+    monkeypatch.setattr("msecnet.inference.commands.predict_normals", interrupted)
+    assert main(["predict", str(tmp_path / "rgb.txt"), "--method", "pca", "-o", str(tmp_path / "p.ply")]) == 130
+    assert capsys.readouterr().err.endswith("msecnet predict: interrupted\n")
+
+
+def test_python_dash_m_and_version():
+    import subprocess
+    import sys
+
+    import msecnet
+    done = subprocess.run([sys.executable, "-m", "msecnet", "--version"], capture_output=True, text=True,
+                          cwd=os.path.dirname(os.path.dirname(msecnet.__file__)))
+    assert done.returncode == 0 and done.stdout.strip() == f"msecnet {msecnet.__version__}"
