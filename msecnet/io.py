@@ -192,29 +192,31 @@ def _cache_path(path):
 
 
 def _cached_text_array(path, ncols, use_cache, coordinates=False):
-    """PCPNet's convention: a text file `F` is cached as float32 `F.npy` next to it (`coordinates`:
-    float64 where float32 would round them, see `coordinate_dtype`). The cache takes its text file's
+    """PCPNet's convention: a text file `F` is cached as float32 `F.npy` next to it; `coordinates` as
+    float64, returned as `coordinate_dtype` makes them (a float32 cache of coordinates, as older
+    versions wrote, is not served: it may have rounded them). The cache takes its text file's
     modification time and counts only while the two agree (an older file copied over the text with
     `cp -p` or `rsync -a` must not be served from the cache); a read-only folder just means no cache."""
-    dtypes = (np.float32, np.float64) if coordinates else (np.float32,)
+    dtype = np.float64 if coordinates else np.float32
+    data = None
     cache = _cache_path(path)
     source = os.stat(path)
     if use_cache and os.path.isfile(cache) and os.stat(cache).st_mtime_ns == source.st_mtime_ns:
         try:
             data = np.load(cache, allow_pickle=False)
-            if data.ndim == 2 and data.shape[1] == ncols and data.dtype in dtypes:
-                return data
+            if not (data.ndim == 2 and data.shape[1] == ncols and data.dtype == dtype):
+                data = None
         except (OSError, ValueError):
-            pass
-    data = read_text_array(path, ncols=ncols, dtype=dtypes[-1])
-    data = coordinate_dtype(data) if coordinates else data
-    if use_cache:
-        try:
-            atomic_write(cache, lambda f: np.save(f, data), overwrite=True)
-            os.utime(cache, ns=(source.st_atime_ns, source.st_mtime_ns))
-        except OSError:
-            pass
-    return data
+            data = None
+    if data is None:
+        data = read_text_array(path, ncols=ncols, dtype=dtype)
+        if use_cache:
+            try:
+                atomic_write(cache, lambda f: np.save(f, data), overwrite=True)
+                os.utime(cache, ns=(source.st_atime_ns, source.st_mtime_ns))
+            except OSError:
+                pass
+    return coordinate_dtype(data) if coordinates else data
 
 
 class PCPNetShape:
@@ -576,10 +578,12 @@ def load_numpy(path, ext):
                                "/ numpy.savez as a numeric array") from None
 
 
-def read_point_cloud(path, use_cache=True, with_normals=True):
+def read_point_cloud(path, use_cache=False, with_normals=True):
     """Read a cloud from .xyz/.txt/.pts (3 columns; columns 4-6 are normals when they are unit
     vectors), .ply, .npy ((n,3) or (n,6)) or .npz (arrays 'points' and optionally 'normals'). A
-    .xyz cloud's PCPNet-style sibling `.normals` file is read as its normals. Returns (points
+    .xyz cloud's PCPNet-style sibling `.normals` file is read as its normals (cached as a .npy
+    beside it with `use_cache`, as PCPNet-layout data is; off by default: no files appear beside a
+    user's cloud). Returns (points
     (n, 3) as precise as the file: float32, or float64 where float32 would round them; normals
     float32 (n, 3) or None, always None without `with_normals`)."""
     path = os.fspath(path)

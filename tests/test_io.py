@@ -60,6 +60,9 @@ def test_pcpnet_shape_keeps_georeferenced_coordinates(tmp_path):
     io.write_pcpnet_shape(tmp_path, "s", utm, n)
     for _ in range(2):  # from the text, then from its cache
         np.testing.assert_allclose(io.read_pcpnet_shape(tmp_path, "s").points, utm, rtol=0, atol=1e-6)
+    np.save(tmp_path / "s.xyz.npy", utm.astype(np.float32))  # the rounded cache older versions wrote
+    os.utime(tmp_path / "s.xyz.npy", ns=(os.stat(tmp_path / "s.xyz").st_mtime_ns,) * 2)
+    np.testing.assert_allclose(io.read_pcpnet_shape(tmp_path, "s").points, utm, rtol=0, atol=1e-6)
 
 
 def test_pcpnet_shape_is_written_whole_or_not_at_all(tmp_path, monkeypatch):
@@ -432,9 +435,9 @@ def test_genuine_pcpnet_files(shared_dir, tmp_path):
                ("testset_no_noise", "testset_low_noise", "testset_med_noise", "testset_high_noise"))
     bunny = io.read_pcpnet_shape(folder, "bunny100k")
     assert bunny.pidx is None and bunny.normals is not None
-    points, normals = io.read_point_cloud(os.path.join(folder, "bunny100k.xyz"), use_cache=False)
+    points, normals = io.read_point_cloud(os.path.join(folder, "bunny100k.xyz"))
     assert points.dtype == np.float64  # as read: six decimals are more than float32 holds
-    np.testing.assert_array_equal(points.astype(np.float32), bunny.points)
+    np.testing.assert_array_equal(points, bunny.points)
     # the sibling .normals is picked up
     np.testing.assert_array_equal(normals, bunny.normals)
 

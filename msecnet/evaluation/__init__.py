@@ -78,7 +78,7 @@ def folder_clouds(data_dir):
                 names.append(stem)
         elif ext in io.CLOUD_EXTENSIONS:
             try:
-                if io.read_point_cloud(os.path.join(data_dir, f), use_cache=False)[1] is not None:
+                if io.read_point_cloud(os.path.join(data_dir, f))[1] is not None:
                     names.append(f)
             except (io.CloudFormatError, OSError):
                 continue
