@@ -54,3 +54,13 @@ def test_python_dash_m_and_version():
     done = subprocess.run([sys.executable, "-m", "msecnet", "--version"], capture_output=True, text=True,
                           cwd=os.path.dirname(os.path.dirname(msecnet.__file__)))
     assert done.returncode == 0 and done.stdout.strip() == f"msecnet {msecnet.__version__}"
+
+
+def test_a_file_for_a_folder_and_a_folder_for_a_file_are_named(tmp_path, capsys):
+    # they said "no such data folder" (the file exists) and "no shipped weights named 'runs/x'"
+    write_point_cloud(tmp_path / "c.npy", np.random.default_rng(0).normal(size=(100, 3)))
+    assert main(["evaluate", str(tmp_path / "c.npy")]) == 2
+    assert "c.npy is a file; evaluate takes a folder of clouds" in capsys.readouterr().err
+    (tmp_path / "run").mkdir()
+    assert main(["predict", str(tmp_path / "c.npy"), "--weights", str(tmp_path / "run"), "-o", str(tmp_path / "o.ply")]) == 2
+    assert f"--weights {tmp_path / 'run'} is a folder; give a weights file (`msecnet export-weights" in capsys.readouterr().err

@@ -29,6 +29,9 @@ def model_kwargs(args):
     from ..pretrained import load_pretrained, load_weights
     if os.path.isfile(args.weights):
         return {"model": load_weights(args.weights)}
+    if os.path.isdir(args.weights):
+        raise ValueError(f"--weights {args.weights} is a folder; give a weights file (`msecnet export-weights "
+                         f"{args.weights} -o model.pt` writes one from a training run)")
     return {"model": load_pretrained(args.weights)}
 
 
@@ -41,6 +44,9 @@ def default_device(args):
 
 def run_evaluate(args):
     from . import report
+    if os.path.isfile(args.data_dir):
+        raise ValueError(f"{args.data_dir} is a file; evaluate takes a folder of clouds (`msecnet predict` "
+                         "takes one file)")
     if not os.path.isdir(args.data_dir):
         raise FileNotFoundError(f"{args.data_dir}: no such data folder")
     k = args.k
