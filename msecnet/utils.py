@@ -56,13 +56,21 @@ class _NoBar:
         return False
 
 
-def device_name(text):
-    """argparse type of --device: a name torch knows, said plainly rather than torch's list of 20 types."""
+def parse_device(device):
+    """torch.device(device), with an unknown name said plainly rather than torch's list of 20 types."""
     import torch
     try:
-        torch.device(text)
-    except RuntimeError:
-        raise argparse.ArgumentTypeError(f"unknown device {text!r}; use cpu, cuda or cuda:N") from None
+        return torch.device(device)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"unknown device {device!r}; use cpu, cuda or cuda:N") from None
+
+
+def device_name(text):
+    """argparse type of --device."""
+    try:
+        parse_device(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
     return text
 
 

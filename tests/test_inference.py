@@ -580,6 +580,11 @@ def test_the_meta_device_is_refused_before_the_model_moves(model, cloud):
     there (Module.to works in place, which would have wiped its weights)."""
     with pytest.raises(ValueError, match="device 'meta' holds no values; use cpu or cuda"):
         estimate_normals(cloud, model=model, device="meta", patch_size=PATCH)
+    with pytest.raises(ValueError, match="unknown device 'gpu'; use cpu, cuda or cuda:N"):  # torch's list of types
+        estimate_normals(cloud, model=model, device="gpu", patch_size=PATCH)
+    if not torch.cuda.is_available():  # it said 'cuda' for cuda:1
+        with pytest.raises(RuntimeError, match="device 'cuda:1' was asked for but this torch has no usable CUDA"):
+            estimate_normals(cloud, model=model, device="cuda:1", patch_size=PATCH)
     assert all(p.device.type == "cpu" for p in model.parameters())
     with pytest.raises(ValueError, match="points are on the 'meta' device, which holds no values"):
         estimate_normals(torch.from_numpy(cloud).to("meta"), model=model, device="cpu", patch_size=PATCH)

@@ -18,6 +18,7 @@ import torch
 from ..model import MSECNet
 from ..ops import _backend
 from ..patches import PATCH_SIZE, Patches, patches_from_neighbourhoods
+from ..utils import parse_device
 from ..utils import progress as progress_bar
 from . import graphs
 from .cover import _check_positive, cover_passes
@@ -326,7 +327,7 @@ def default_batch_size(device):
 
 def _resolve_device(device, model, points):
     if device is not None:
-        device = torch.device(device)
+        device = parse_device(device)
     elif model is not None:
         device = next(model.parameters()).device
     elif points.is_cuda:
@@ -336,7 +337,8 @@ def _resolve_device(device, model, points):
     if device.type == "meta":  # checked before the model moves: Module.to would drop its weights in place
         raise ValueError("device 'meta' holds no values; use cpu or cuda")
     if device.type == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError("device 'cuda' was asked for but this torch has no usable CUDA device; use the CPU (--device cpu, or device=\"cpu\" in Python)")
+        raise RuntimeError(f"device {str(device)!r} was asked for but this torch has no usable CUDA device; use the CPU "
+                           "(--device cpu, or device=\"cpu\" in Python)")
     if device.type == "cuda" and device.index is None:  # "cuda" = the current device, as tensors name it
         device = torch.device("cuda", torch.cuda.current_device())
     return device
