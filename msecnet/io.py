@@ -221,8 +221,8 @@ def _cached_text_array(path, ncols, use_cache, coordinates=False):
 
 class PCPNetShape:
     """One cloud in the PCPNet layout: points (n, 3) float32 (float64 where float32 would round
-    them) and, where the files exist, normals
-    (n, 3), curvatures (n, 2) and evaluation indices pidx (int64)."""
+    them) and, where the files exist, normals (n, 3), curvatures (n, 2) and evaluation indices
+    pidx (int64)."""
 
     def __init__(self, name, points, normals=None, curv=None, pidx=None):
         self.name, self.points, self.normals, self.curv, self.pidx = name, points, normals, curv, pidx
@@ -583,9 +583,8 @@ def read_point_cloud(path, use_cache=False, with_normals=True):
     vectors), .ply, .npy ((n,3) or (n,6)) or .npz (arrays 'points' and optionally 'normals'). A
     .xyz cloud's PCPNet-style sibling `.normals` file is read as its normals (cached as a .npy
     beside it with `use_cache`, as PCPNet-layout data is; off by default: no files appear beside a
-    user's cloud). Returns (points
-    (n, 3) as precise as the file: float32, or float64 where float32 would round them; normals
-    float32 (n, 3) or None, always None without `with_normals`)."""
+    user's cloud). Returns (points (n, 3) as precise as the file: float32, or float64 where float32
+    would round them; normals float32 (n, 3) or None, always None without `with_normals`)."""
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path}: no such file" if not os.path.isdir(path) else
