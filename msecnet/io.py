@@ -640,16 +640,22 @@ def check_output(output, inputs, overwrite, may_replace_inputs=False, extensions
     the messages is the CLI's name for `overwrite`."""
     if os.path.splitext(output)[1].lower() not in extensions:
         raise ValueError(f"{output}: unsupported output extension; use one of {', '.join(extensions)}")
-    taken = {os.path.realpath(p) for path in inputs if path for p in output_paths(path) + [path]}
+    # the same file, whatever the name: a symbolic or a hard link to an input is that input
+    taken = {_file_id(p) for path in inputs if path for p in output_paths(path) + [path] if os.path.exists(p)}
     for path in output_paths(output):
         if os.path.isdir(path):
             raise IsADirectoryError(f"{path} is a folder; give a file name for the output")
-        if os.path.realpath(path) in taken and not (may_replace_inputs and overwrite):
+        if os.path.exists(path) and _file_id(path) in taken and not (may_replace_inputs and overwrite):
             raise FileExistsError(f"{path} is an input (or its normals file); refusing to overwrite it. Choose "
                                   "another output" + (", or pass --overwrite to replace it" if may_replace_inputs else ""))
         if os.path.exists(path) and not overwrite:
             raise FileExistsError(f"{path} already exists; choose another output or pass --overwrite")
     check_can_write(output)
+
+
+def _file_id(path):
+    st = os.stat(path)
+    return st.st_dev, st.st_ino
 
 
 def check_can_write(path):

@@ -396,6 +396,9 @@ def test_check_output_guards_every_file_a_writer_makes(tmp_path):
     with pytest.raises(FileExistsError, match=r"a\.ply is an input"):
         io.check_output(str(tmp_path / "a.ply"), inputs[:1], overwrite=False, may_replace_inputs=True)
     io.check_output(str(tmp_path / "a.ply"), inputs[:1], overwrite=True, may_replace_inputs=True)
+    os.link(tmp_path / "a.ply", tmp_path / "hard.ply")  # it said "already exists", or let it through with --overwrite
+    with pytest.raises(FileExistsError, match=r"hard\.ply is an input"):
+        io.check_output(str(tmp_path / "hard.ply"), inputs[:1], overwrite=True)
     with pytest.raises(ValueError, match="unsupported output extension"):
         io.check_output(str(tmp_path / "a.png"), inputs, overwrite=False)
     (tmp_path / "d.ply").mkdir()
