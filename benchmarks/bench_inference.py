@@ -64,7 +64,7 @@ def file_io_seconds(path, points, repeats):
         for r in range(repeats):
             if path:
                 start = time.perf_counter()
-                io.read_point_cloud(path, use_cache=False)
+                io.read_point_cloud(path)
                 reads.append(time.perf_counter() - start)
             start = time.perf_counter()
             io.write_point_cloud(os.path.join(tmp, f"out{r}.ply"), points, normals)
@@ -203,7 +203,7 @@ def main(argv=None):
     precisions = args.precisions or (sorted(PRECISIONS) if device.type == "cuda" else ["fp32"])
     path = None if args.points else args.cloud or default_cloud()
     if path:
-        points, _ = io.read_point_cloud(path, use_cache=False)
+        points, _ = io.read_point_cloud(path)
         source = os.path.basename(path)
     else:
         n = args.points or 100_000

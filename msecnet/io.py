@@ -578,13 +578,13 @@ def load_numpy(path, ext):
                                "/ numpy.savez as a numeric array") from None
 
 
-def read_point_cloud(path, use_cache=False, with_normals=True):
+def read_point_cloud(path, with_normals=True):
     """Read a cloud from .xyz/.txt/.pts (3 columns; columns 4-6 are normals when they are unit
     vectors), .ply, .npy ((n,3) or (n,6)) or .npz (arrays 'points' and optionally 'normals'). A
-    .xyz cloud's PCPNet-style sibling `.normals` file is read as its normals (cached as a .npy
-    beside it with `use_cache`, as PCPNet-layout data is; off by default: no files appear beside a
-    user's cloud). Returns (points (n, 3) as precise as the file: float32, or float64 where float32
-    would round them; normals float32 (n, 3) or None, always None without `with_normals`)."""
+    .xyz cloud's PCPNet-style sibling `.normals` file is read as its normals (not cached, unlike
+    PCPNet-layout data: no files appear beside a user's cloud). Returns (points (n, 3) as precise
+    as the file: float32, or float64 where float32 would round them; normals float32 (n, 3) or
+    None, always None without `with_normals`)."""
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path}: no such file" if not os.path.isdir(path) else
@@ -618,7 +618,7 @@ def read_point_cloud(path, use_cache=False, with_normals=True):
     elif normals is None and ext == ".xyz":  # PCPNet's layout; the other formats hold their own normals
         sibling = os.path.splitext(path)[0] + ".normals"
         if os.path.isfile(sibling):
-            normals = _cached_text_array(sibling, 3, use_cache) if use_cache else read_text_array(sibling, 3)
+            normals = read_text_array(sibling, 3)
     normals = None if normals is None else np.asarray(normals, dtype=np.float32)
     _check_cloud(path, points, normals)
     return points, normals
