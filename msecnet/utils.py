@@ -37,6 +37,14 @@ def progress(iterable=None, total=None, desc=None, disable=None, unit="it"):
     return tqdm(iterable, total=total, desc=desc, disable=disable, unit=unit, dynamic_ncols=True)
 
 
+def close_at_count(bar):
+    """Closes a bar whose total was an estimate at the count it reached, so that it ends full."""
+    if getattr(bar, "total", None) is not None and not bar.disable:
+        bar.total = bar.n
+        bar.refresh()
+    bar.close()
+
+
 class _NoBar:
     """Stands in for a manually updated tqdm bar when tqdm is absent."""
 

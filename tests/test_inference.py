@@ -4,6 +4,7 @@ files). Small clouds and patches keep it fast on the CPU; the pipeline does not 
 import copy
 import math
 import os
+import re
 import subprocess
 import sys
 import warnings
@@ -245,6 +246,15 @@ def test_pipelined_stages_equal_their_plain_composition(model, cloud):
     expected = torch.nn.functional.normalize(merger.result()[inverse], dim=1).numpy()
     normals = estimate_normals(cloud, model=model, device="cpu", patch_size=PATCH, batch_size=8, seed=2)
     np.testing.assert_array_equal(normals, expected)
+
+
+def test_progress_bar_ends_full(model, cloud, capsys):
+    """The bar's total is an estimate of the cover's batches; it ends at the count it reached."""
+    pytest.importorskip("tqdm")
+    estimate_normals(cloud, model=model, device="cpu", patch_size=PATCH, batch_size=1, seed=2, progress=True)
+    last = capsys.readouterr().err.replace("\r", "\n").strip().splitlines()[-1]
+    done, total = re.search(r"(\d+)/(\d+)", last).groups()
+    assert done == total and "100%" in last, last
 
 
 def test_cover_candidate_counts_do_not_change_the_normals(model, cloud):

@@ -18,8 +18,7 @@ import torch
 from ..model import MSECNet
 from ..ops import _backend
 from ..patches import PATCH_SIZE, Patches, patches_from_neighbourhoods
-from ..utils import parse_device
-from ..utils import progress as progress_bar
+from ..utils import close_at_count, parse_device, progress as progress_bar
 from . import graphs
 from .cover import _check_positive, cover_passes
 from .merge import MERGES, NormalMerger
@@ -131,7 +130,7 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
                     bar.update(1)
                 if found is None:
                     break
-            bar.close()
+            close_at_count(bar)  # `expected` is an estimate of the cover's patches
             normals = merger.result()[inverse]  # duplicates take their first copy's normal
     finally:
         model.train(was_training)
