@@ -1,6 +1,7 @@
 """Normal orientation, Poisson reconstruction and rendering (msecnet.surface)."""
 import os
 import sys
+import warnings
 from types import SimpleNamespace
 
 import numpy as np
@@ -65,6 +66,24 @@ def test_each_component_gets_its_own_seed(seed):
     points, outward = np.concatenate([a, b]), np.concatenate([na, nb])
     oriented = orient_normals(points, random_flips(outward, rng))
     np.testing.assert_allclose(oriented, outward)
+
+
+def test_a_graph_in_fragments_is_named(seed):
+    """k = 1 or 2 cuts a sphere into hundreds of fragments, each oriented on its own: a warning says
+    so; two objects and a few stray points at k = 10 are not fragments."""
+    rng = np.random.default_rng(seed)
+    points, outward = sphere(3000, rng)
+    for k in (1, 2):
+        with pytest.warns(UserWarning, match=r"splits into \d+ fragments of fewer than 100 points, holding "
+                                             r"\d+% of the points.*raise k"):
+            orient_normals(points, random_flips(outward, rng), k=k)
+    b, nb = sphere(1200, rng, centre=(5, 1, -2), radius=0.7)
+    strays = rng.uniform(10, 20, size=(5, 3))
+    points = np.concatenate([points, b, strays])
+    normals = np.concatenate([outward, nb, np.tile([[0.0, 0.0, 1.0]], (5, 1))])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        orient_normals(points, random_flips(normals, rng))
 
 
 def test_repeated_points_orient_with_their_surface(seed):

@@ -8,6 +8,8 @@ seed is an extreme point of the component, whose outward direction is known. All
 vectorised: the propagation is a prefix product of per-edge signs along the tree, computed by
 pointer jumping in O(n log depth).
 """
+import warnings
+
 import numpy as np
 import torch
 from scipy.sparse import coo_matrix, csr_matrix
@@ -18,6 +20,9 @@ from msecnet.ops import knn
 
 # Keeps every graph edge strictly positive: scipy's sparse graphs treat an explicit zero as "no edge".
 _WEIGHT_FLOOR = 1e-6
+# Components this small are fragments of a surface, not objects: each takes its sign from its own
+# extreme point, which a fragment's few normals decide badly. Warn when they hold this share of points.
+_FRAGMENT_POINTS, _FRAGMENT_SHARE = 100, 0.01
 
 
 def orient_normals(points, normals, k=10, viewpoint=None, neighbors=None):
@@ -61,6 +66,7 @@ def propagation_signs(points, unit_normals, neighbors):
     graph = _riemannian_graph(points, unit_normals, neighbors)
     forest = minimum_spanning_tree(graph)
     num_components, labels = connected_components(forest, directed=False)
+    _warn_fragments(labels)
     seeds, seed_signs = _component_seeds(points, unit_normals, labels, num_components)
 
     # One virtual root joined to every seed turns the forest into a single tree, so one BFS and one
@@ -80,6 +86,18 @@ def propagation_signs(points, unit_normals, neighbors):
     relative[:n] = np.where(dots < 0, -1, 1)
     relative[seeds] = seed_signs
     return _prefix_product_to_root(relative, parent)[:n]
+
+
+def _warn_fragments(labels):
+    limit = min(_FRAGMENT_POINTS, len(labels) // 2)  # a small cloud in one piece is no fragment
+    sizes = np.bincount(labels)
+    in_fragments = sizes[labels] < limit
+    if in_fragments.mean() >= _FRAGMENT_SHARE:
+        fragments = int((sizes < limit).sum())
+        warnings.warn(f"the neighbour graph splits into {fragments} "
+                      f"fragments of fewer than {limit} points, holding {in_fragments.mean():.0%} of "
+                      "the points; each fragment is oriented on its own and may come out flipped: raise k "
+                      "(10 joins most scans) or give a viewpoint", stacklevel=3)
 
 
 def _riemannian_graph(points, unit_normals, neighbors):
