@@ -34,10 +34,11 @@ def test_angle_errors_are_unoriented():
     assert metrics.pgp(errors) == {5: 0.5, 10: 0.5, 15: 0.75, 20: 0.75, 25: 0.75, 30: 0.75}
     angles, share = metrics.pgp_curve(errors)
     assert share[0] == 0 and share[-1] == 1 and (np.diff(share) >= 0).all()
-    with pytest.raises(ValueError, match="NaN"):
-        metrics.angle_errors(np.full((1, 3), np.nan), gt[:1])
-    with pytest.raises(ValueError, match="zero-length"):
-        metrics.angle_errors(np.zeros((1, 3)), gt[:1])
+    for bad in (np.full((1, 3), np.nan), np.zeros((1, 3)), [[0.0, np.inf, 0.0]]):
+        with pytest.raises(ValueError, match="predicted normals: 1 of 1 are of zero length or NaN/Inf; cannot score them"):
+            metrics.angle_errors(bad, gt[:1])
+    tiny = np.array([[0.0, 0.0, 1e-200], [3e-170, 4e-170, 0.0]])  # their squares underflow to zero
+    np.testing.assert_allclose(metrics.angle_errors(tiny, [[0, 0, 1.0], [0.6, 0.8, 0]]), [0, 0], atol=1e-6)
 
 
 # ----------------------------------------------------------------------------------- test data

@@ -202,8 +202,7 @@ def evaluate(data_dir, lists=None, method="pca", k=None, device=None, show_progr
             if normals is None:
                 skipped[name] = "no ground-truth normals"
                 continue
-            truth = np.abs(normals if pidx is None else normals[pidx]).sum(1)
-            unusable = int((~np.isfinite(truth) | (truth == 0)).sum())
+            unusable = metrics.unscorable_rows(normals if pidx is None else normals[pidx])
             if unusable:  # checked before the estimate, which may take minutes
                 skipped[name] = f"{unusable} ground-truth normals of zero length or NaN/Inf"
                 continue

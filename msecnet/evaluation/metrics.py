@@ -5,16 +5,20 @@ import numpy as np
 PGP_THRESHOLDS = (5, 10, 15, 20, 25, 30)
 
 
+def unscorable_rows(v):
+    """How many rows of (n, 3) normals `v` cannot be scored: NaN/Inf or of zero length."""
+    v = np.asarray(v, dtype=np.float64)
+    return int((~np.isfinite(v).all(1) | ~(v != 0).any(1)).sum())
+
+
 def _unit(v, name):
     v = np.asarray(v, dtype=np.float64)
     if v.ndim != 2 or v.shape[1] != 3:
         raise ValueError(f"{name} must have shape (n, 3), got {v.shape}")
-    if not np.isfinite(v).all():
-        raise ValueError(f"{name} holds NaN or Inf values; the estimator failed on some points")
-    length = np.sqrt((v * v).sum(1))
-    if (length == 0).any():
-        raise ValueError(f"{name} holds {int((length == 0).sum())} zero-length vectors; cannot score them")
-    return v / length[:, None]
+    if unscorable := unscorable_rows(v):
+        raise ValueError(f"{name}: {unscorable} of {len(v)} are of zero length or NaN/Inf; cannot score them")
+    v = v / np.abs(v).max(1, keepdims=True)  # so that the squares of tiny vectors do not underflow
+    return v / np.sqrt((v * v).sum(1))[:, None]
 
 
 def angle_errors(pred, gt, oriented=False):
