@@ -8,7 +8,7 @@ PGP_THRESHOLDS = (5, 10, 15, 20, 25, 30)
 def unscorable_rows(v):
     """How many rows of (n, 3) normals `v` cannot be scored: NaN/Inf or of zero length."""
     v = np.asarray(v, dtype=np.float64)
-    return int((~np.isfinite(v).all(1) | ~(v != 0).any(1)).sum())
+    return int((~np.isfinite(v).all(1) | (v == 0).all(1)).sum())
 
 
 def _unit(v, name):
