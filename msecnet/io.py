@@ -624,6 +624,35 @@ def read_point_cloud(path, with_normals=True):
     return points, normals
 
 
+def read_normals(path, num_points):
+    """The normals that FILE gives for a cloud of `num_points` points: a `.normals` or 3-column
+    `.txt` table, an (n, 3) `.npy` array, a `.npz` array 'normals' (points optional), or the normals
+    of any cloud file (`read_point_cloud`: columns 4-6 of a table when they are unit vectors, an
+    `.xyz`'s sibling `.normals`, PLY nx ny nz). Never the coordinates of a cloud without normals."""
+    path = os.fspath(path)
+    ext = os.path.splitext(path)[1].lower()
+    if ext == ".normals":
+        normals = read_text_array(path, ncols=3)
+    elif ext in (".txt", ".npy") and os.path.isfile(path):
+        table = read_text_array(path) if ext == ".txt" else load_numpy(path, ext)
+        if table.ndim != 2 or table.dtype.kind not in "fiu" or table.shape[1] < 3:
+            raise CloudFormatError(f"{path}: normals must be a numeric table of 3 columns (nx ny nz) or "
+                                   f"6 (x y z nx ny nz), got {table.dtype} {table.shape}")
+        normals = table if table.shape[1] == 3 else _normal_columns(path, table)
+    elif ext == ".npz" and os.path.isfile(path):
+        normals = load_numpy(path, ext)[1]
+    else:
+        normals = read_point_cloud(path)[1]
+    if normals is None:
+        raise CloudFormatError(f"{path} holds no normals" + (" (3 columns are coordinates in a .xyz; its normals go "
+                                                            "in a sibling .normals file)" if ext == ".xyz" else ""))
+    if normals.ndim != 2 or normals.shape[1] != 3 or normals.dtype.kind not in "fiu":
+        raise CloudFormatError(f"{path}: normals must be a numeric (n, 3) array, got {normals.dtype} {normals.shape}")
+    if len(normals) != num_points:
+        raise ValueError(f"{path} has {len(normals)} normals but the cloud has {num_points} points")
+    return normals.astype(np.float32, copy=False)
+
+
 def output_paths(path):
     """Every file `write_point_cloud(path, ..., normals)` creates or replaces: .xyz puts normals in a
     sibling .normals (and removes an old one when written without)."""

@@ -10,7 +10,7 @@ import torch
 from scipy.spatial import ConvexHull, cKDTree
 
 from msecnet import cli
-from msecnet.io import read_pcpnet_shape, read_point_cloud, write_point_cloud
+from msecnet.io import CloudFormatError, read_normals, read_pcpnet_shape, read_point_cloud, write_point_cloud
 from msecnet.ops import use_backend
 from msecnet.surface import orient_normals, poisson_reconstruct, read_mesh, write_mesh
 from msecnet.surface.render import cluster_vertices
@@ -382,6 +382,27 @@ def test_cli_normals_from_a_numpy_array(tmp_path, ext):
     np.save(tmp_path / "short.npy", outward[:-1])
     assert cli.main(["orient", str(tmp_path / "cloud.xyz"), "--normals", str(tmp_path / "short.npy"),
                      "-o", str(tmp_path / "x.ply")]) == 2
+
+
+def test_cli_normals_from_a_text_cloud(tmp_path):
+    """--normals naming a text cloud with normals (x y z nx ny nz .txt, or the .xyz + .normals pair
+    that predict writes) read its first three columns, the coordinates, as normals; a .xyz without
+    normals was taken the same way. Now its normals are read, or it is refused."""
+    rng = np.random.default_rng(9)
+    points, outward = sphere(300, rng)
+    points = 2 * points + 5  # coordinates far from the normals, so reading them as normals shows
+    write_point_cloud(tmp_path / "cloud.xyz", points)
+    flipped = random_flips(outward, rng)
+    for name in ("with_normals.txt", "with_normals.xyz"):
+        write_point_cloud(tmp_path / name, points, flipped)
+        out = tmp_path / f"oriented_{name}.ply"
+        assert cli.main(["orient", str(tmp_path / "cloud.xyz"), "--normals", str(tmp_path / name), "-o", str(out)]) == 0
+        np.testing.assert_allclose(read_point_cloud(out)[1], outward, atol=1e-6)
+    with pytest.raises(CloudFormatError, match="holds no normals.*sibling .normals"):
+        read_normals(tmp_path / "cloud.xyz", len(points))
+    np.savetxt(tmp_path / "xyzrgb.txt", np.hstack([points, rng.uniform(0, 255, (len(points), 3))]))
+    with pytest.warns(UserWarning, match="not unit vectors"), pytest.raises(CloudFormatError, match="holds no normals"):
+        read_normals(tmp_path / "xyzrgb.txt", len(points))
 
 
 def test_cli_reconstruct(tmp_path, capsys):

@@ -4,7 +4,7 @@ import time
 
 import numpy as np
 
-from msecnet.io import CLOUD_EXTENSIONS, check_output, load_numpy, read_point_cloud, read_text_array, write_point_cloud
+from msecnet.io import CLOUD_EXTENSIONS, check_output, read_normals, read_point_cloud, write_point_cloud
 
 from ..utils import positive_int
 from .orient import orient_normals
@@ -59,29 +59,9 @@ def add_commands(subparsers):
 def _cloud_arguments(p, k_help="neighbours per point in the orientation graph (default 10)"):
     p.add_argument("input", help="cloud with normals (PLY with nx ny nz, .xyz with a sibling .normals, ...)")
     p.add_argument("--normals", metavar="FILE",
-                   help="normals for INPUT, one row per point (a cloud with normals, a 3-column text table "
-                        "or an (n, 3) .npy array), if INPUT has none")
+                   help="normals for INPUT, one row per point, if INPUT has none: a cloud file with normals (as "
+                        "INPUT), a .normals or 3-column .txt table, or an (n, 3) .npy array")
     p.add_argument("-k", "--k", type=positive_int, default=10, help=k_help)
-
-
-def read_normals(path, num_points):
-    """Normals from a cloud file that has them or from a plain table of 3 columns (.normals, the
-    (n, 3) .npy array that numpy.save writes, or a .npz holding an array 'normals' alone)."""
-    ext = os.path.splitext(path)[1].lower()
-    table = None
-    if ext in (".npy", ".npz") and os.path.isfile(path):
-        table = load_numpy(path, ext) if ext == ".npy" else load_numpy(path, ext)[1]
-    if table is not None and table.ndim == 2 and table.shape[1] == 3 and table.dtype.kind in "fiu":
-        normals = table
-    elif ext in (".ply", ".npy", ".npz"):
-        _, normals = read_point_cloud(path)
-        if normals is None:
-            raise ValueError(f"{path} holds no normals")
-    else:
-        normals = read_text_array(path, ncols=3)
-    if len(normals) != num_points:
-        raise ValueError(f"{path} has {len(normals)} normals but the cloud has {num_points} points")
-    return normals
 
 
 def _read_cloud_with_normals(args):
