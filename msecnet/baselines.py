@@ -17,6 +17,7 @@ import torch
 from . import ops
 from .inference.estimate import array_tensor, check_real, normalised
 from .ops import _checks
+from .utils import TooFewPointsError
 
 METHODS = ("pca", "jet")
 DEFAULT_K = {"pca": 16, "jet": 16}
@@ -105,7 +106,7 @@ def estimate_normals_classical(points, method="pca", k=None, query_idx=None, dev
     points = _as_points(points, device)
     n = points.shape[0]
     if n < k:
-        raise ValueError(f"the cloud has {n} points but k = {k} neighbours were asked for; use a smaller --k")
+        raise TooFewPointsError(f"the cloud has {n} points but k = {k} neighbours were asked for; use a smaller --k")
     _checks.check_points("points", points)  # before a NaN spreads through the centre to every row
     # Normals depend on neither position nor scale: centred in float64 and scaled by a power of two
     # (as for MSECNet), so a georeferenced scan keeps its precision in the kNN and in float32 fits,

@@ -4,6 +4,11 @@ import hashlib
 import sys
 
 
+class TooFewPointsError(ValueError):
+    """A cloud smaller than the method needs (one patch, or k neighbours): a property of that cloud,
+    so a run over many clouds skips it and goes on."""
+
+
 def file_sha256(path):
     """Hex sha256 of a file, read in 1 MiB blocks."""
     h = hashlib.sha256()

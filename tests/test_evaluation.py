@@ -286,6 +286,22 @@ def test_a_broken_cloud_is_skipped_with_its_reason_and_the_others_are_scored(pro
     assert noisy["clouds"] == names["testset_med_noise"][:1] and noisy["mean_rmse"] > 0
 
 
+def test_a_cloud_too_small_for_the_method_is_skipped_and_the_others_are_scored(protocol_dir, tmp_path):
+    # a 10-point cloud used to stop the whole run ("the cloud has 10 points but k = 16 ..."), naming no cloud
+    root, names = protocol_dir
+    folder = tmp_path / "data"
+    shutil.copytree(root, folder)
+    tiny = names["testset_low_noise"][0]
+    rng = np.random.default_rng(3)
+    np.savetxt(folder / f"{tiny}.xyz", rng.normal(size=(10, 3)))
+    np.savetxt(folder / f"{tiny}.normals", np.tile([0.0, 0.0, 1.0], (10, 1)))
+    (folder / f"{tiny}.pidx").unlink(missing_ok=True)
+    results, _ = evaluation.evaluate(str(folder), ["testset_low_noise"], method="pca", show_progress=False)
+    entry = results["lists"]["testset_low_noise"]
+    assert entry["skipped"][tiny].startswith("too small: the cloud has 10 points but k = 16")
+    assert entry["clouds"] == names["testset_low_noise"][1:] and entry["mean_rmse"] > 0
+
+
 def test_a_list_of_missing_clouds_is_reported_as_missing(protocol_dir, tmp_path, capsys):
     # it used to say that none of the listed clouds "has ground-truth normals"
     root, _ = protocol_dir

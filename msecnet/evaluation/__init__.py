@@ -15,6 +15,7 @@ import numpy as np
 from .. import io
 from ..data.pcpnet import available_lists, list_path
 from ..data.suite import TEST_LISTS
+from ..utils import TooFewPointsError
 from . import metrics
 
 METHODS = ("msecnet", "pca", "jet")
@@ -206,8 +207,12 @@ def evaluate(data_dir, lists=None, method="pca", k=None, device=None, show_progr
             if unusable:  # checked before the estimate, which may take minutes
                 skipped[name] = f"{unusable} ground-truth normals of zero length or NaN/Inf"
                 continue
-            result, errors, query = evaluate_cloud(points, normals, pidx, method, k, device, full_cloud,
-                                                   **model_kwargs)
+            try:
+                result, errors, query = evaluate_cloud(points, normals, pidx, method, k, device, full_cloud,
+                                                       **model_kwargs)
+            except TooFewPointsError as exc:
+                skipped[name] = f"too small: {exc}"
+                continue
             kept = result, errors.astype(np.float32), query, points[query]
             if stamp:
                 _keep(done_dir, name, stamp, kept)

@@ -18,7 +18,7 @@ import torch
 from ..model import MSECNet
 from ..ops import _backend
 from ..patches import PATCH_SIZE, Patches, patches_from_neighbourhoods
-from ..utils import close_at_count, parse_device, progress as progress_bar
+from ..utils import TooFewPointsError, close_at_count, parse_device, progress as progress_bar
 from . import graphs
 from .cover import _check_positive, cover_passes
 from .merge import MERGES, NormalMerger
@@ -315,7 +315,7 @@ def _check_count(points, distinct, patch_size):
     are removed: the first check needs no device work)."""
     if distinct < patch_size:
         have = "but" if distinct == points else f"but only {distinct} distinct positions;"
-        raise ValueError(f"the cloud has {points} points {have} MSECNet needs at least {patch_size} (one patch); use "
+        raise TooFewPointsError(f"the cloud has {points} points {have} MSECNet needs at least {patch_size} (one patch); use "
                          f"a classical estimator for tiny clouds (msecnet predict --method pca) or a denser sampling")
 
 
