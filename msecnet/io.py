@@ -88,19 +88,22 @@ def _open_text(path):
     return open(path, "r", encoding="utf-8-sig", errors="replace")
 
 
-def _first_bad_line(path, ncols):
-    """Locate the first line that is not `ncols` numbers (slow path, only after a failed parse)."""
-    first = None
+def _first_bad_line(path, ncols, skiprows=0):
+    """Locate the first line after `skiprows` that is not `ncols` numbers (slow path, only after a
+    failed parse)."""
+    first = first_line = None
     with _open_text(path) as f:
         for lineno, line in enumerate(f, 1):
             fields = line.split()
-            if not fields or fields[0].startswith("#"):
+            if lineno <= skiprows or not fields or fields[0].startswith("#"):
                 continue
-            first = first or len(fields)
+            first, first_line = first or len(fields), first_line or fields
             if ncols is not None and len(fields) < ncols:
                 return lineno, f"expected {ncols} numbers, found {len(fields)}: {line.strip()[:60]!r}"
             if ncols is None and len(fields) != first:
-                return lineno, f"expected {first} numbers like the first row, found {len(fields)}"
+                count = first == 1 and first_line[0].isdigit()
+                hint = "; the first row looks like a point count: remove it, or name the file .pts" if count else ""
+                return lineno, f"expected {first} numbers like the first row, found {len(fields)}{hint}"
             for pos, field in enumerate(fields[:ncols] if ncols else fields, 1):
                 try:
                     float(field)
@@ -131,14 +134,14 @@ def read_text_array(path, ncols=None, dtype=np.float64, skiprows=0):
             with _open_text(path) as f:
                 data = np.loadtxt(f, dtype=np.float64, comments="#", ndmin=2, skiprows=skiprows)
     except ValueError:
-        lineno, why = _first_bad_line(path, ncols)
+        lineno, why = _first_bad_line(path, ncols, skiprows)
         where = f"line {lineno}" if lineno else "somewhere"
         raise CloudFormatError(f"{path}, {where}: {why}") from None
     if data.size == 0:
         raise CloudFormatError(f"{path}: the file holds no data rows")
     if ncols is not None:
         if data.shape[1] < ncols:
-            lineno, why = _first_bad_line(path, ncols)
+            lineno, why = _first_bad_line(path, ncols, skiprows)
             raise CloudFormatError(f"{path}, line {lineno or 1}: {why}")
         data = data[:, :ncols]
     if not np.isfinite(data).all():

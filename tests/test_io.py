@@ -321,6 +321,15 @@ def test_leica_pts_and_hints_for_csv_and_headers(tmp_path):
     np.savetxt(tmp_path / "h.txt", p, header="x y z", comments="")
     with pytest.raises(io.CloudFormatError, match="line 1: .*a header line\\? start it with '#'"):
         io.read_point_cloud(tmp_path / "h.txt")
+    # a bad row of a .pts was reported as line 2, "expected 1 numbers like the first row" (the count line)
+    lines = (tmp_path / "scan.pts").read_text().splitlines()
+    lines[20] = "1.0 2.0"
+    (tmp_path / "bad.pts").write_text("\n".join(lines) + "\n")
+    with pytest.raises(io.CloudFormatError, match="bad.pts, line 21: expected 7 numbers like the first row, found 2$"):
+        io.read_point_cloud(tmp_path / "bad.pts")
+    (tmp_path / "count.xyz").write_text("30\n" + "\n".join(lines[1:]) + "\n")
+    with pytest.raises(io.CloudFormatError, match="line 2: .*looks like a point count: remove it, or name the file .pts"):
+        io.read_point_cloud(tmp_path / "count.xyz")
 
 
 def test_text_from_windows_editors_and_other_encodings(tmp_path):
