@@ -669,8 +669,8 @@ def check_output(output, inputs, overwrite, may_replace_inputs=False, extensions
     """Refuse, before any (long) work, an output that a writer cannot write or must not: an extension
     not among `extensions`, a folder, an input file (any of `inputs`, or its sibling .normals; unless
     `may_replace_inputs` and `overwrite`), or an existing file without `overwrite`. `--overwrite` in
-    the messages is the CLI's name for `overwrite`."""
-    if os.path.splitext(output)[1].lower() not in extensions:
+    the messages is the CLI's name for `overwrite`; `extensions=None` takes any."""
+    if extensions is not None and os.path.splitext(output)[1].lower() not in extensions:
         raise ValueError(f"{output}: unsupported output extension; use one of {', '.join(extensions)}")
     # the same file, whatever the name: a symbolic or a hard link to an input is that input
     taken = {_file_id(p) for path in inputs if path for p in output_paths(path) + [path] if os.path.exists(p)}

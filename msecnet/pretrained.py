@@ -1,11 +1,13 @@
 """Shipped weights: `msecnet/weights/<name>.pt` (config + state dict, at most 16 MB, float16 where
 needed to fit) beside `<name>.json`, the model card (data, protocol, epochs, commit, losses, sha256
 of the .pt). `save_weights` writes both; `load_pretrained` checks the hash and builds the model."""
+import io
 import json
 import os
 
 import torch
 
+from .io import atomic_write, write_text
 from .utils import file_sha256
 
 WEIGHTS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "weights")
@@ -33,15 +35,13 @@ def save_weights(model, path, card, half=None):
         half = fp32_bytes > MAX_BYTES * 0.98
     if half:
         state = {k: v.half() if v.is_floating_point() else v for k, v in state.items()}
-    tmp = path + ".tmp"
-    torch.save({"format": FORMAT, "config": model.config.to_dict(), "state_dict": state}, tmp)
-    if os.path.getsize(tmp) > MAX_BYTES:
-        os.remove(tmp)
+    buffer = io.BytesIO()  # at most 16 MB: sized in memory, so nothing is left behind when it is too big
+    torch.save({"format": FORMAT, "config": model.config.to_dict(), "state_dict": state}, buffer)
+    if buffer.tell() > MAX_BYTES:
         raise ValueError(f"{path}: weights would take more than 16 MB even in float16")
-    os.replace(tmp, path)
+    atomic_write(path, lambda f: f.write(buffer.getbuffer()), overwrite=True)
     card = dict(card, file=os.path.basename(path), sha256=file_sha256(path), dtype="float16" if half else "float32")
-    with open(os.path.splitext(path)[0] + ".json", "w") as f:
-        json.dump(card, f, indent=2)
+    write_text(os.path.splitext(path)[0] + ".json", json.dumps(card, indent=2), overwrite=True)
     return card
 
 

@@ -343,10 +343,19 @@ def test_cli_export_never_replaces_the_card_nor_writes_weights_over_it(tmp_path,
     notes = tmp_path / "w.json"
     notes.write_text("my notes")      # a .json beside the weights used to be replaced without --overwrite
     assert main(["export-weights", str(tmp_path / "run"), "-o", str(tmp_path / "w.pt")]) == 2
-    assert f"{notes} already exists; pass --overwrite or choose another -o" in capsys.readouterr().err
+    assert f"{notes} already exists; choose another output or pass --overwrite" in capsys.readouterr().err
     assert notes.read_text() == "my notes" and not os.path.exists(tmp_path / "w.pt")
     assert main(["export-weights", str(tmp_path / "run"), "-o", str(tmp_path / "w.pt"), "--overwrite"]) == 0
     assert json.loads(notes.read_text())["steps"] == 2
+    # a folder as -o, or as the card's path, used to fail after the export ("Is a directory: 'wdir.tmp' ->
+    # 'wdir'"), leaving wdir.tmp behind, or with the weights written and the card not
+    before = sorted(os.listdir(tmp_path))
+    (tmp_path / "wdir").mkdir()
+    (tmp_path / "v.json").mkdir()
+    for out in ("wdir", "v.pt"):
+        assert main(["export-weights", str(tmp_path / "run"), "-o", str(tmp_path / out), "--overwrite"]) == 2
+        assert "is a folder; give a file name for the output" in capsys.readouterr().err
+    assert sorted(os.listdir(tmp_path)) == sorted(before + ["wdir", "v.json"])
 
 
 def test_an_out_that_is_a_file_is_refused_before_the_data_loads(data_dir, tmp_path, monkeypatch):

@@ -4,6 +4,7 @@ import dataclasses
 import json
 import os
 
+from ..io import check_output
 from ..model import MSECNetConfig
 from ..utils import device_name
 from . import checkpoint as ckpt
@@ -118,9 +119,8 @@ def _export(args):
     if card_path == args.output:
         raise ValueError(f"-o {args.output}: -o names the weights file (.pt); its model card is written beside "
                          "it as .json")
-    for path in (args.output, card_path):
-        if os.path.exists(path) and not args.overwrite:
-            raise FileExistsError(f"{path} already exists; pass --overwrite or choose another -o")
+    for path in (args.output, card_path):  # before the checkpoint loads: folders, unwritable places, old files
+        check_output(path, [], args.overwrite, extensions=None)
     card = {"description": args.description} if args.description else {}
     written = ckpt.export_weights(args.run_dir, args.output, card)
     print(json.dumps(written, indent=2))
