@@ -466,6 +466,10 @@ def read_ply(path):
     return data
 
 
+# nx ny nz (what write_ply writes; Open3D, MeshLab, CloudCompare), normal_x ... (PCL)
+_PLY_NORMAL_NAMES = (("nx", "ny", "nz"), ("normal_x", "normal_y", "normal_z"))
+
+
 def _ply_vertex_arrays(path, data):
     if "vertex" not in data:
         raise CloudFormatError(f"{path}: the PLY file has no 'vertex' element")
@@ -477,8 +481,10 @@ def _ply_vertex_arrays(path, data):
                                f"{', '.join(missing)} (has {', '.join(names)})")
     points = np.stack([np.asarray(v[c], dtype=np.float64) for c in "xyz"], 1)
     normals = None
-    if all(c in names for c in ("nx", "ny", "nz")):
-        normals = np.stack([np.asarray(v[c], dtype=np.float64) for c in ("nx", "ny", "nz")], 1)
+    for columns in _PLY_NORMAL_NAMES:
+        if all(c in names for c in columns):
+            normals = np.stack([np.asarray(v[c], dtype=np.float64) for c in columns], 1)
+            break
     return points, normals
 
 

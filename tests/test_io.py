@@ -234,6 +234,21 @@ def test_ply_ascii_and_big_endian(tmp_path):
     assert m is None
 
 
+def test_ply_normals_named_as_pcl_writes_them(tmp_path):
+    # normal_x normal_y normal_z (PCL's names) used to read as "has no normals"
+    p, n = _cloud(20)
+    io.write_ply(tmp_path / "a.ply", p, n, binary=False)
+    text = (tmp_path / "a.ply").read_text()
+    for axis in "xyz":
+        text = text.replace(f"property double n{axis}\n", f"property double normal_{axis}\n")
+        text = text.replace(f"property float n{axis}\n", f"property float normal_{axis}\n")
+    assert "normal_z" in text
+    (tmp_path / "pcl.ply").write_text(text)
+    q, m = io.read_point_cloud(tmp_path / "pcl.ply")
+    np.testing.assert_allclose(q, p, atol=1e-6)
+    np.testing.assert_allclose(m, n, atol=1e-6)
+
+
 @pytest.mark.parametrize("binary", [False, True])
 def test_ply_float_lists(tmp_path, binary):
     """MeshLab writes texture coordinates as a list of floats beside each face's vertex indices: the
