@@ -335,7 +335,7 @@ def _read_ply_header(f, path):
             fmt = words[1]
         elif words[0] == "element":
             if len(words) != 3 or not words[2].isdigit():
-                raise CloudFormatError(f"{path}, header line {lineno}: bad element line {raw.strip()!r}")
+                raise CloudFormatError(f"{path}, header line {lineno}: bad element line {' '.join(words)!r}")
             elements.append({"name": words[1], "count": int(words[2]), "props": []})
         elif words[0] == "property":
             if not elements:
@@ -348,7 +348,7 @@ def _read_ply_header(f, path):
             elif len(words) == 3 and words[1] in _PLY_TYPES:
                 elements[-1]["props"].append((words[2], _PLY_TYPES[words[1]]))
             else:
-                raise CloudFormatError(f"{path}, header line {lineno}: bad property line {raw.strip()!r}")
+                raise CloudFormatError(f"{path}, header line {lineno}: bad property line {' '.join(words)!r}")
         else:
             raise CloudFormatError(f"{path}, header line {lineno}: unexpected {words[0]!r}")
     if fmt is None:

@@ -374,7 +374,7 @@ def test_corrupt_files_name_the_problem(tmp_path):
     with pytest.raises(io.CloudFormatError, match="two properties named 'x'"):
         io.read_point_cloud(tmp_path / "two.ply")
     (tmp_path / "prop.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 1\nproperty\nend_header\n1\n")
-    with pytest.raises(io.CloudFormatError, match="bad property line"):
+    with pytest.raises(io.CloudFormatError, match="bad property line 'property'$"):
         io.read_point_cloud(tmp_path / "prop.ply")
     lists = b"ply\nformat binary_little_endian 1.0\nelement vertex 2\nproperty float x\nproperty float y\n" \
             b"property float z\nproperty list uchar float extra\nend_header\n"

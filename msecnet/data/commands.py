@@ -58,7 +58,13 @@ def add_commands(subparsers):
     d.add_argument("--delete-zip", action="store_true", help="delete the downloaded zip after unpacking")
     d.set_defaults(func=run_download)
 
-    m = sub.add_parser("make-suite", help="generate the PCPNet-like suite (CGAL meshes + analytic shapes)")
+    m = sub.add_parser(
+        "make-suite", help="generate the PCPNet-like suite (CGAL meshes + analytic shapes)",
+        description="Generate the PCPNet-like benchmark suite with PCPNet's recipe (it is not PCPNet): "
+                    "100 000-point clouds sampled from Debian's CGAL example meshes (fetched with apt-get "
+                    "and cached unless --meshes is given) and analytic shapes, each with the clean, three "
+                    "noise and two density variants, ground-truth normals, evaluation indices (.pidx) and "
+                    "PCPNet's list files. Clouds already present are kept, so an interrupted run resumes.")
     m.add_argument("dir", help="output folder")
     m.add_argument("--meshes", default=None,
                    help="folder with the CGAL .off meshes (default: fetched with apt-get and cached)")
