@@ -559,6 +559,17 @@ def test_far_outliers_leave_a_georeferenced_scan_its_precision(numpy_normals, mo
     assert np.median(np.degrees(np.arccos(cosine))) < 1e-3
 
 
+def test_the_centre_is_each_axis_lower_median_of_its_distinct_values(device):
+    from msecnet.inference.estimate import _distinct_median
+    rng = np.random.default_rng(11)
+    for n in (1, 2, 7, 1000):
+        xyz = rng.integers(-5, 6, (n, 3)).astype(np.float64) * rng.choice([1.0, 0.5], 3)  # many ties
+        xyz[rng.random(n) < 0.3] = 0.0
+        expected = [np.unique(col)[(len(np.unique(col)) - 1) // 2] for col in xyz.T]
+        got = _distinct_median(torch.from_numpy(xyz).to(device))
+        np.testing.assert_array_equal(got.cpu().numpy(), expected)
+
+
 def test_cli_predict_keeps_georeferenced_coordinates(weights_file, tmp_path, capsys):
     shift = np.array([512345.0, 4123456.0, 250.0])  # UTM: float32 would move points by up to 0.25
     points = sphere(760).numpy().astype(np.float64) * 2 + shift

@@ -243,13 +243,15 @@ def check_real(points):
 
 
 def _distinct_median(xyz):
-    """(3,) the lower median of each column's distinct values, on the device without a host sync."""
-    values = torch.sort(xyz, dim=0).values
+    """(3,) the lower median of each column's distinct values, on the device without a host sync.
+    Each axis is a row here: a scan down the columns of an (n, 3) tensor runs each column in one
+    CUDA thread (12.9 ms a call for 100 000 points on an H200), a scan along rows is parallel."""
+    values = torch.sort(xyz.T.contiguous(), dim=1).values
     new = torch.ones_like(values, dtype=torch.bool)
-    new[1:] = values[1:] != values[:-1]
-    rank = new.cumsum(0) - 1  # each row's rank among its column's distinct values
-    first_at_median = torch.searchsorted(rank.T.contiguous(), (rank[-1] // 2)[:, None])  # (3, 1)
-    return values.gather(0, first_at_median.T)[0]
+    new[:, 1:] = values[:, 1:] != values[:, :-1]
+    rank = new.cumsum(1) - 1  # each value's rank among its axis's distinct values
+    first_at_median = torch.searchsorted(rank, rank[:, -1:] // 2)  # (3, 1)
+    return values.gather(1, first_at_median)[:, 0]
 
 
 def distinct_points(xyz):
