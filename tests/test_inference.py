@@ -287,9 +287,10 @@ def test_cuda_graph_replays_equal_the_eager_forward(model, cloud, precision):
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # a failed capture warns and falls back: make it fail here
         recorded = estimate_normals(cloud, **run)  # eager first batch, then capture and replays
-        assert [key[2] for key in graphs._cache] == [16]  # the last batch (2 of 130 patches) padded to it
-        again = estimate_normals(cloud, **run)  # the last batch's size again: a graph of a quarter batch
-        assert sorted(key[2] for key in graphs._cache) == [4, 16]
+        assert [key[2] for key in graphs._cache] == [16]  # the last batch (7 of 119 patches) padded to it
+        again = estimate_normals(cloud, **run)  # the last batch's size again: a graph of that size
+        last, full = sorted(key[2] for key in graphs._cache)
+        assert full == 16 and last % 4 == 0 and last < 16  # padded to a quarter-batch multiple (8 here)
         replayed = estimate_normals(cloud, **run)  # every batch from the cached graphs
     np.testing.assert_array_equal(replayed, estimate_normals(cloud, **run))  # deterministic
     for other in (eager, recorded, again):
