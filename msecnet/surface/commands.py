@@ -1,5 +1,4 @@
 """`msecnet orient`, `msecnet reconstruct` and `msecnet render`."""
-import os
 import time
 
 import numpy as np
