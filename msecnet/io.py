@@ -102,7 +102,7 @@ def _first_bad_line(path, ncols, skiprows=0):
                 return lineno, f"expected {ncols} numbers, found {len(fields)}: {line.strip()[:60]!r}"
             if ncols is None and len(fields) != first:
                 count = first == 1 and first_line[0].isdigit()
-                hint = "; the first row looks like a point count: remove it, or name the file .pts" if count else ""
+                hint = "; the first row looks like a point count: remove it (a .pts cloud may keep it)" if count else ""
                 return lineno, f"expected {first} numbers like the first row, found {len(fields)}{hint}"
             for pos, field in enumerate(fields[:ncols] if ncols else fields, 1):
                 try:
@@ -127,7 +127,7 @@ def read_text_array(path, ncols=None, dtype=np.float64, skiprows=0):
     an error."""
     path = os.fspath(path)
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path}: no such file")
+        raise FileNotFoundError(f"{path} is a folder; give a file" if os.path.isdir(path) else f"{path}: no such file")
     try:
         with warnings.catch_warnings():  # an empty file: numpy warns, then our error says it better
             warnings.simplefilter("ignore", UserWarning)
@@ -549,19 +549,26 @@ def _check_cloud(path, points, normals):
         raise CloudFormatError(f"{path}: normals have shape {normals.shape} but points {points.shape}")
 
 
+def _not_unit(vectors):
+    """None when every row is a unit vector (within 0.1), else what their lengths are."""
+    lengths = np.linalg.norm(vectors, axis=1)
+    if np.isfinite(lengths).all() and np.abs(lengths - 1).max() <= 0.1:
+        return None
+    bad = int((~np.isfinite(lengths)).sum())
+    finite = lengths[np.isfinite(lengths)]
+    spread = f"lengths {finite.min():.3g} to {finite.max():.3g}" if len(finite) else "no finite lengths"
+    return spread + (f"; {bad} rows hold NaN/Inf" if bad else "")
+
+
 def _normal_columns(path, table):
     """Columns 4-6 of a text or .npy table when they are unit vectors, else None: x y z r g b
     (CloudCompare) and x y z i r g b (Leica .pts) are as common as x y z nx ny nz."""
     if table.shape[1] < 6:
         return None
-    lengths = np.linalg.norm(table[:, 3:6], axis=1)
-    if np.isfinite(lengths).all() and np.abs(lengths - 1).max() <= 0.1:
+    why = _not_unit(table[:, 3:6])
+    if why is None:
         return table[:, 3:6]
-    bad = int((~np.isfinite(lengths)).sum())
-    finite = lengths[np.isfinite(lengths)]
-    spread = f"lengths {finite.min():.3g} to {finite.max():.3g}" if len(finite) else "no finite lengths"
-    warnings.warn(f"{path}: columns 4-6 are not unit vectors ({spread}" + (f"; {bad} rows hold NaN/Inf" if bad else "")
-                  + "), so they are not read as normals", stacklevel=3)
+    warnings.warn(f"{path}: columns 4-6 are not unit vectors ({why}), so they are not read as normals", stacklevel=3)
     return None
 
 
@@ -634,24 +641,34 @@ def read_point_cloud(path, with_normals=True):
 
 
 def read_normals(path, num_points):
-    """The normals that FILE gives for a cloud of `num_points` points: a `.normals` or 3-column
-    `.txt` table, an (n, 3) `.npy` array, a `.npz` array 'normals' (points optional), or the normals
-    of any cloud file (`read_point_cloud`: columns 4-6 of a table when they are unit vectors, an
-    `.xyz`'s sibling `.normals`, PLY nx ny nz). Never the coordinates of a cloud without normals."""
+    """The normals that FILE gives for a cloud of `num_points` points:
+    - a `.xyz`, `.pts` or `.ply` file is a cloud: its normals as `read_point_cloud` reads them
+      (columns 4-6 when they are unit vectors, a `.xyz`'s sibling `.normals`, PLY nx ny nz);
+    - a `.npz`: its array 'normals' (an array 'points' is optional);
+    - any other file is a table (`.normals`, `.txt`, `.npy`, text of another name): 3 columns are
+      the normals (a warning says so when they are not unit vectors: coordinates, perhaps), and of
+      6 columns or more, columns 4-6 when they are unit vectors."""
     path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path} is a folder; give a file" if os.path.isdir(path) else f"{path}: no such file")
     ext = os.path.splitext(path)[1].lower()
-    if ext == ".normals":
-        normals = read_text_array(path, ncols=3)
-    elif ext in (".txt", ".npy") and os.path.isfile(path):
-        table = read_text_array(path) if ext == ".txt" else load_numpy(path, ext)
-        if table.ndim != 2 or table.dtype.kind not in "fiu" or table.shape[1] < 3:
-            raise CloudFormatError(f"{path}: normals must be a numeric table of 3 columns (nx ny nz) or "
-                                   f"6 (x y z nx ny nz), got {table.dtype} {table.shape}")
-        normals = table if table.shape[1] == 3 else _normal_columns(path, table)
-    elif ext == ".npz" and os.path.isfile(path):
+    if ext in (".xyz", ".pts", ".ply"):
+        normals = read_point_cloud(path)[1]
+    elif ext == ".npz":
         normals = load_numpy(path, ext)[1]
     else:
-        normals = read_point_cloud(path)[1]
+        table = load_numpy(path, ext) if ext == ".npy" else read_text_array(path)
+        if table.ndim != 2 or table.dtype.kind not in "fiu" or not (table.shape[1] == 3 or table.shape[1] >= 6):
+            raise CloudFormatError(f"{path}: a table of normals has 3 columns (nx ny nz), or 6 or more with the "
+                                   f"normals in columns 4-6 (x y z nx ny nz ...); got {table.dtype} {table.shape}")
+        if table.shape[1] == 3:
+            normals = table
+            why = None if ext == ".normals" else _not_unit(table)  # PCPNet's own files may hold any lengths
+            if why:
+                warnings.warn(f"{path}: the normals are not unit vectors ({why}); if these are a cloud's "
+                              "coordinates, give the file that holds its normals", stacklevel=2)
+        else:
+            normals = _normal_columns(path, table)
     if normals is None:
         raise CloudFormatError(f"{path} holds no normals" + (" (3 columns are coordinates in a .xyz; its normals go "
                                                             "in a sibling .normals file)" if ext == ".xyz" else ""))

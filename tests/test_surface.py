@@ -403,6 +403,17 @@ def test_cli_normals_from_a_text_cloud(tmp_path):
     np.savetxt(tmp_path / "xyzrgb.txt", np.hstack([points, rng.uniform(0, 255, (len(points), 3))]))
     with pytest.warns(UserWarning, match="not unit vectors"), pytest.raises(CloudFormatError, match="holds no normals"):
         read_normals(tmp_path / "xyzrgb.txt", len(points))
+    np.savetxt(tmp_path / "coordinates.txt", points)  # a 3-column table is normals, but these are not unit
+    with pytest.warns(UserWarning, match="not unit vectors .*if these are a cloud's coordinates"):
+        read_normals(tmp_path / "coordinates.txt", len(points))
+    np.savetxt(tmp_path / "normals.dat", flipped)  # a plain table under any other name
+    np.testing.assert_allclose(read_normals(tmp_path / "normals.dat", len(points)), flipped, atol=1e-6)
+    np.savetxt(tmp_path / "four.txt", np.hstack([flipped, np.ones((len(points), 1))]))
+    with pytest.raises(CloudFormatError, match="a table of normals has 3 columns .* got float64 \\(300, 4\\)"):
+        read_normals(tmp_path / "four.txt", len(points))
+    (tmp_path / "folder.normals").mkdir()
+    with pytest.raises(FileNotFoundError, match="folder.normals is a folder; give a file"):
+        read_normals(tmp_path / "folder.normals", len(points))
 
 
 def test_cli_reconstruct(tmp_path, capsys):
