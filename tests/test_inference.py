@@ -20,6 +20,7 @@ from msecnet.inference.cover import neighbourhoods
 from msecnet.inference.estimate import distinct_points
 from msecnet.model import MSECNet
 from msecnet.pretrained import load_weights, save_weights
+from msecnet.utils import TooFewPointsError
 
 
 def _native_knn_works():
@@ -475,7 +476,7 @@ def test_bad_input_gets_clear_errors(model, cloud):
     bad[17, 2] = np.inf
     with pytest.raises(ValueError, match=r"NaN or Inf coordinates in 2 rows \(3, 17\)"):
         estimate_normals(bad, model=model, patch_size=PATCH)
-    with pytest.raises(ValueError, match="has 20 points but MSECNet needs at least 32"):
+    with pytest.raises(TooFewPointsError, match="has 20 points but MSECNet needs at least 32"):
         estimate_normals(cloud[:20], model=model, patch_size=PATCH)
     with pytest.raises(ValueError, match=r"shape \(n, 3\)"):
         estimate_normals(cloud[:, :2], model=model, patch_size=PATCH)

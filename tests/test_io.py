@@ -343,7 +343,7 @@ def test_leica_pts_and_hints_for_csv_and_headers(tmp_path):
     with pytest.raises(io.CloudFormatError, match="bad.pts, line 21: expected 7 numbers like the first row, found 2$"):
         io.read_point_cloud(tmp_path / "bad.pts")
     (tmp_path / "count.xyz").write_text("30\n" + "\n".join(lines[1:]) + "\n")
-    with pytest.raises(io.CloudFormatError, match="line 2: .*looks like a point count: remove it, or name the file .pts"):
+    with pytest.raises(io.CloudFormatError, match="line 2: .*looks like a point count: remove it \\(a .pts cloud may keep it\\)"):
         io.read_point_cloud(tmp_path / "count.xyz")
 
 

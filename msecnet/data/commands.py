@@ -61,10 +61,11 @@ def add_commands(subparsers):
     m = sub.add_parser(
         "make-suite", help="generate the PCPNet-like suite (CGAL meshes + analytic shapes)",
         description="Generate the PCPNet-like benchmark suite with PCPNet's recipe (it is not PCPNet): "
-                    "100 000-point clouds sampled from Debian's CGAL example meshes (fetched with apt-get "
-                    "and cached unless --meshes is given) and analytic shapes, each with the clean, three "
-                    "noise and two density variants, ground-truth normals, evaluation indices (.pidx) and "
-                    "PCPNet's list files. Clouds already present are kept, so an interrupted run resumes.")
+                    "clouds (100 000 points by default) sampled from Debian's CGAL example meshes (fetched "
+                    "with apt-get and cached unless --meshes is given) and analytic shapes, each clean and "
+                    "at three noise levels, the test shapes also in two uneven densities, with ground-truth "
+                    "normals, evaluation indices (.pidx) and PCPNet's list files. Clouds already present "
+                    "are kept, so an interrupted run resumes.")
     m.add_argument("dir", help="output folder")
     m.add_argument("--meshes", default=None,
                    help="folder with the CGAL .off meshes (default: fetched with apt-get and cached)")

@@ -76,7 +76,8 @@ def run_evaluate(args):
     print(report.pgp_markdown(results))
     skipped = sum(len(e["skipped"]) for e in results["lists"].values())
     if skipped:
-        print(f"({skipped} listed clouds skipped: no ground truth, unreadable or missing files; see the report)")
+        print(f"({skipped} listed clouds skipped: missing, unreadable, without ground truth or too small; "
+              "see the report)")
     if args.json:
         report.write_json(args.json, results)
         report.write_errors(os.path.splitext(args.json)[0] + "_errors.npz", per_point)

@@ -317,8 +317,9 @@ def _check_count(points, distinct, patch_size):
     are removed: the first check needs no device work)."""
     if distinct < patch_size:
         have = "but" if distinct == points else f"but only {distinct} distinct positions;"
-        raise TooFewPointsError(f"the cloud has {points} points {have} MSECNet needs at least {patch_size} (one patch); use "
-                         f"a classical estimator for tiny clouds (msecnet predict --method pca) or a denser sampling")
+        raise TooFewPointsError(f"the cloud has {points} points {have} MSECNet needs at least {patch_size} (one "
+                                "patch); use a classical estimator for tiny clouds (msecnet predict --method pca) or "
+                                "a denser sampling")
 
 
 def default_batch_size(device):
