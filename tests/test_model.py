@@ -7,7 +7,7 @@ import torch.nn.functional as F
 
 from msecnet import ops
 from msecnet.model import MSECNet, MSECNetConfig, normal_loss
-from msecnet.model.msecnet import _Hierarchy
+from msecnet.model.msecnet import D_OUT, _Hierarchy
 from msecnet.model.layers import (EdgeConv, MultiScaleFusion, Neighbourhood, PNConv, Upsample, interpolation,
                                   kept_eval_weights, knn_rows, neighbourhood)
 from msecnet.ops import _lib
@@ -471,6 +471,21 @@ def test_compiled_model_equals_the_eager_model(device):
     _assert_rel_close(_flat(grads_c), _flat(grads_e), "gradients", rtol_grad)
 
 
+def test_the_eval_head_gives_normals_in_float32_under_autocast():
+    """The network's last product ran in the autocast dtype, so bf16 rounded every component of the
+    predicted normals to 8 bits: 0.03 degrees RMSE after the merge, most of bf16's accuracy cost."""
+    torch.manual_seed(3)
+    model = MSECNet(256).eval()
+    fb = torch.randn(200, D_OUT)
+    with torch.no_grad():
+        full = model._head(fb)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            half = model._head(fb)
+    assert half.dtype == torch.float32
+    assert (half != half.bfloat16().float()).float().mean() > 0.9  # not bf16 values
+    assert float((half - full).norm() / full.norm()) < 0.02  # only the hidden layer ran in bf16
+
+
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
 def test_autocast_on_cuda(dtype):
     if not torch.cuda.is_available() or _native_missing("cuda"):
@@ -482,7 +497,7 @@ def test_autocast_on_cuda(dtype):
         full = model(xyz)
         with torch.autocast("cuda", dtype=dtype):
             half = model(xyz)
-    assert half.dtype == dtype
+    assert half.dtype == torch.float32  # the last product runs in float32 (see the CPU test below)
     assert float((half.float() - full).norm() / full.norm()) < 0.1
     model.train()
     with torch.autocast("cuda", dtype=dtype):

@@ -276,7 +276,11 @@ class MSECNet(nn.Module):
         if self.training:
             return self.head(fb)
         linear, bn, _, _, out = self.head  # eval: Linear+BN folded, ReLU in the product, no dropout
-        return F.linear(lbr_eval(self.head, fb, linear, bn), out.weight, out.bias)
+        h = lbr_eval(self.head, fb, linear, bn)
+        # The normal itself in the parameters' dtype: bf16 would round each component to 8 bits, which
+        # costs 0.03 degrees RMSE after the merge (genuine PCPNet bunny, 30 000 points).
+        with torch.autocast(h.device.type, enabled=False):
+            return F.linear(h.to(out.weight.dtype), out.weight, out.bias)
 
     def _backbone(self, xyz):
         """f^b (None without a decoder), the stream's S scales as (features, Interpolation onto the
