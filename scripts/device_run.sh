@@ -33,11 +33,13 @@ step_build() {
 step_tests() {
   # The full log goes to $LOGS: the reply keeps only the tail. STOP_ON_FAIL=1 makes a failure stop
   # the call's later steps (a kernel under test must pass before anything trains on it).
-  # TESTS_SECONDS bounds it (a kernel that hangs must not eat the call).
-  (cd tests && timeout "${TESTS_SECONDS:-900}" python -m pytest -q -rfEs -p no:cacheprovider "${TEST_FILES[@]}" \
-     > "$LOGS/tests.log" 2>&1)
+  # TESTS_SECONDS bounds it (a kernel that hangs must not eat the call). -v names every test as it
+  # ends, so a failure is named even when the limit cuts pytest off before its summary (2026-12-21).
+  # The CPU compile test takes two minutes there and CI runs it: the GPU machine skips it.
+  (cd tests && timeout "${TESTS_SECONDS:-900}" python -m pytest -v -rfEs -p no:cacheprovider "${TEST_FILES[@]}" \
+     --deselect "test_model.py::test_compiled_model_equals_the_eager_model[cpu]" > "$LOGS/tests.log" 2>&1)
   local rc=$?
-  grep -E "^(FAILED|ERROR)|passed|failed" "$LOGS/tests.log" | tail -30
+  grep -E " (FAILED|ERROR)|^(FAILED|ERROR)|[0-9]+ passed|[0-9]+ failed" "$LOGS/tests.log" | tail -30
   if [ "${STOP_ON_FAIL:-0}" = 1 ] && [ $rc != 0 ]; then echo "tests failed (exit $rc): stopping"; exit 1; fi
 }
 # sanitize TOOL SECONDS FILTER FILE...: the tests of FILE... that pytest's -k FILTER picks, under
