@@ -37,7 +37,7 @@ step_tests() {
   # ends, so a failure is named even when the limit cuts pytest off before its summary (2026-12-21).
   # The CPU compile test takes two minutes there and CI runs it: the GPU machine skips it.
   (cd tests && timeout "${TESTS_SECONDS:-900}" python -m pytest -v -rfEs -p no:cacheprovider "${TEST_FILES[@]}" \
-     --deselect "test_model.py::test_compiled_model_equals_the_eager_model[cpu]" > "$LOGS/tests.log" 2>&1)
+     -k "not (test_compiled_model_equals_the_eager_model and cpu)" > "$LOGS/tests.log" 2>&1)
   local rc=$?
   grep -E " (FAILED|ERROR)|^(FAILED|ERROR)|[0-9]+ passed|[0-9]+ failed" "$LOGS/tests.log" | tail -30
   if [ "${STOP_ON_FAIL:-0}" = 1 ] && [ $rc != 0 ]; then echo "tests failed (exit $rc): stopping"; exit 1; fi
