@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # Fills the git-ignored .carry/ here with what scripts/device_run.sh reads on the device machine
 # (name .carry in the run's carry list): the genuine netsuke100k.xyz that bench_inference.py times,
-# and, given a BASE commit, base.tar.xz for the A/B steps: this checkout's HEAD with BASE's version
-# of PATHS (default csrc/cuda: the kernels), so both sides of the A/B run the same benchmark scripts.
-# Usage: bash scripts/device_carry.sh [BASE ["PATH..."]]
+# and, given a BASE commit, base.tar.xz for the kernel A/B steps: this checkout's HEAD with BASE's
+# csrc/cuda, so both sides of the A/B run the same benchmark scripts.
+# Usage: bash scripts/device_carry.sh [BASE]
 set -euo pipefail
 shared=${MSECNET_SHARED:-../shared}
 mkdir -p .carry/shared/data/pcpnet
@@ -11,8 +11,7 @@ cp "$shared/data/pcpnet/netsuke100k.xyz" .carry/shared/data/pcpnet/
 if [ -n "${1:-}" ]; then
   tree=$(mktemp -d)
   git archive HEAD | tar x -C "$tree"
-  paths=${2:-csrc/cuda}
-  (cd "$tree" && rm -rf $paths) && git archive "$1" $paths | tar x -C "$tree"
+  rm -rf "$tree/csrc/cuda" && git archive "$1" csrc/cuda | tar x -C "$tree"
   tar cJf .carry/base.tar.xz -C "$tree" . && rm -rf "$tree"
 fi
 du -sh .carry
