@@ -121,13 +121,18 @@ def _pts_count_line(path):
     return int(len(first) == 1 and first[0].isdigit())
 
 
+def _require_file(path, what="a file"):
+    """Before a reader opens `path`: a missing path, or a folder, said as such."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path} is a folder; give {what}" if os.path.isdir(path) else f"{path}: no such file")
+
+
 def read_text_array(path, ncols=None, dtype=np.float64, skiprows=0):
     """Whitespace-separated numbers, one row per line ('#' comments and blank lines ignored), after
     `skiprows` lines. With `ncols`, the first `ncols` columns of every row are returned and fewer is
     an error."""
     path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path} is a folder; give a file" if os.path.isdir(path) else f"{path}: no such file")
+    _require_file(path)
     try:
         with warnings.catch_warnings():  # an empty file: numpy warns, then our error says it better
             warnings.simplefilter("ignore", UserWarning)
@@ -602,9 +607,7 @@ def read_point_cloud(path, with_normals=True):
     as the file: float32, or float64 where float32 would round them; normals float32 (n, 3) or
     None, always None without `with_normals`)."""
     path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path}: no such file" if not os.path.isdir(path) else
-                                f"{path} is a folder; give a point-cloud file")
+    _require_file(path, "a point-cloud file")
     ext = os.path.splitext(path)[1].lower()
     if ext in TEXT_EXTENSIONS:
         table = read_text_array(path, skiprows=_pts_count_line(path) if ext == ".pts" else 0)
@@ -649,8 +652,7 @@ def read_normals(path, num_points):
       the normals (a warning says so when they are not unit vectors: coordinates, perhaps), and of
       6 columns or more, columns 4-6 when they are unit vectors."""
     path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path} is a folder; give a file" if os.path.isdir(path) else f"{path}: no such file")
+    _require_file(path)
     ext = os.path.splitext(path)[1].lower()
     if ext in (".xyz", ".pts", ".ply"):
         normals = read_point_cloud(path)[1]
