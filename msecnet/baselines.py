@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from . import ops
-from .inference.estimate import array_tensor, check_real, normalised
+from .inference.estimate import array_tensor, check_real, distinct_points, normalised
 from .ops import _checks
 from .utils import TooFewPointsError
 
@@ -80,9 +80,12 @@ def _jet_normals(nbrs, centre):
     local = local / scale  # conditioning only: a uniform scale leaves the normal direction unchanged
     x, y, z = local[..., 2], local[..., 1], local[..., 0]
     design = torch.stack([torch.ones_like(x), x, y, x * x, x * y, y * y], -1)
-    gram = design.transpose(1, 2) @ design
+    # The 6 x 6 solve in float64 whatever the fit's dtype: a float32 Gram matrix of a neighbourhood
+    # near a line is singular to float32 rounding, however small the ridge
+    gram = (design.transpose(1, 2) @ design).double()
     ridge = 1e-10 * torch.eye(JET_TERMS, dtype=gram.dtype, device=gram.device)
-    coef = torch.linalg.solve(gram + ridge, (design.transpose(1, 2) @ z[..., None]))[..., 0]
+    rhs = (design.transpose(1, 2) @ z[..., None]).double()
+    coef = torch.linalg.solve(gram + ridge, rhs)[..., 0].to(local.dtype)
     normal_local = torch.stack([torch.ones_like(coef[:, 0]), -coef[:, 2], -coef[:, 1]], 1)  # (e3, e2, e1)
     normal = (frame @ normal_local[..., None])[..., 0]
     return normal / normal.norm(dim=1, keepdim=True)
@@ -112,6 +115,12 @@ def estimate_normals_classical(points, method="pca", k=None, query_idx=None, dev
     # (as for MSECNet), so a georeferenced scan keeps its precision in the kNN and in float32 fits,
     # and the squared distances of float32 clouds near 1e20 or 1e-30 wide do not overflow or underflow
     points = normalised(points, points.device, points.dtype)
+    # Copies of a point are one position: k neighbours holding a few positions fit no plane (a cloud
+    # stored twice over gave half its normals tens of degrees off). Each row is estimated as its first copy.
+    points, copy_of, _ = distinct_points(points)
+    if points.shape[0] < k:
+        raise TooFewPointsError(f"the cloud has {n} points but only {points.shape[0]} distinct positions, fewer "
+                                f"than k = {k} neighbours; use a smaller --k")
     if query_idx is not None:
         query_idx = torch.as_tensor(query_idx, device=points.device)
         if query_idx.numel() and (query_idx.is_floating_point() or query_idx.is_complex()
@@ -120,8 +129,9 @@ def estimate_normals_classical(points, method="pca", k=None, query_idx=None, dev
             raise ValueError(f"query_idx must be integer row indices, got {str(query_idx.dtype).replace('torch.', '')}"
                              " (for a boolean mask pass np.flatnonzero(mask))")
         query_idx = query_idx.long()
+    query_idx = copy_of if query_idx is None else copy_of[query_idx]
     idx = neighbourhoods(points, k, query_idx)
-    centres = points if query_idx is None else points[query_idx]
+    centres = points[query_idx]
     estimator = _ESTIMATORS[method]
     out = torch.empty((idx.shape[0], 3), dtype=dtype, device=points.device)
     step = max(1, _CHUNK_ELEMENTS // (k * 3))

@@ -8,6 +8,7 @@ import torch
 
 from msecnet import io
 from msecnet.baselines import estimate_normals_classical
+from msecnet.utils import TooFewPointsError
 
 
 pytestmark = pytest.mark.usefixtures("built_backend")
@@ -97,10 +98,21 @@ def test_bad_input_errors():
         estimate_normals_classical(bad, "pca", 4)
 
 
-def test_duplicate_points_give_finite_normals():
-    p = np.repeat(np.random.default_rng(0).normal(size=(50, 3)), 20, axis=0)
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_copies_of_points_get_the_normals_of_the_cloud_without_them(dtype):
+    """A cloud stored 8 times over put 8 copies of 2 positions among a point's 16 neighbours: PCA and
+    jet gave 45 degrees on average on a paraboloid (jet in float32 raised a singular-matrix error)."""
+    p, truth = _paraboloid(1500, seed=2)
+    stored = np.repeat(p, 8, axis=0)
     for method in ("pca", "jet"):
-        assert torch.isfinite(estimate_normals_classical(p, method, 16)).all()
+        once = estimate_normals_classical(p, method, 16, dtype=dtype).numpy()
+        copies = estimate_normals_classical(stored, method, 16, dtype=dtype).numpy()
+        np.testing.assert_array_equal(copies, np.repeat(once, 8, axis=0))
+        assert np.median(_angles(copies, np.repeat(truth, 8, axis=0))) < 2
+        subset = estimate_normals_classical(stored, method, 16, query_idx=[5, 8 * 700 + 3], dtype=dtype).numpy()
+        np.testing.assert_array_equal(subset, once[[0, 700]])
+    with pytest.raises(TooFewPointsError, match="has 80 points but only 10 distinct positions, fewer than k = 16"):
+        estimate_normals_classical(np.repeat(p[:10], 8, axis=0), "pca", 16)
 
 
 def test_an_empty_query_gives_no_normals():

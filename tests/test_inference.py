@@ -444,16 +444,17 @@ def test_normals_do_not_depend_on_the_clouds_position_or_scale(numpy_normals, mo
         np.testing.assert_allclose(np.abs(normals), np.abs(numpy_normals), rtol=0, atol=1e-3)
 
 
-def test_distinct_points_keep_the_first_copies_in_order():
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_distinct_points_keep_the_first_copies_in_order(dtype):
     gen = torch.Generator().manual_seed(7)
-    xyz = torch.randint(-2, 3, (401, 3), generator=gen).float() / 2  # signed: the sign bit reaches the key
+    xyz = torch.randint(-2, 3, (401, 3), generator=gen).to(dtype) / 2  # signed: the sign bit reaches the key
     xyz[11] = -0.0  # equal to +0.0, so a duplicate of any origin row
     distinct, inverse, first_rows = distinct_points(xyz)
     _, first = np.unique((xyz + 0.0).numpy(), axis=0, return_index=True)
     torch.testing.assert_close(distinct, xyz[np.sort(first)] + 0.0, rtol=0, atol=0)
     torch.testing.assert_close(distinct[inverse], xyz + 0.0, rtol=0, atol=0)
     assert torch.equal(first_rows, torch.from_numpy(np.sort(first)))
-    unique = torch.rand(300, 3, generator=gen)
+    unique = torch.rand(300, 3, generator=gen, dtype=dtype)
     distinct, inverse, first_rows = distinct_points(unique)
     assert torch.equal(distinct, unique) and torch.equal(inverse, torch.arange(300))
     assert torch.equal(first_rows, torch.arange(300))

@@ -254,19 +254,24 @@ def _distinct_median(xyz):
     return values.gather(1, first_at_median)[:, 0]
 
 
+_SAME_WIDTH_INT = {torch.float16: torch.int16, torch.bfloat16: torch.int16, torch.float32: torch.int32,
+                   torch.float64: torch.int64}
+
+
 def distinct_points(xyz):
-    """(the distinct rows of float32 `xyz` in their first copy's order, each row's index among them,
+    """(the distinct rows of float `xyz` in their first copy's order, each row's index among them,
     the rows of those first copies).
     Exact duplicates carry no geometry, and the kNN breaks distance ties by index, so a patch around
     a cluster of coincident points (scanners store missing returns as the origin) holds only the
     cluster's first 700 copies: every other copy would need a patch of its own (3 000 copies at one
     spot turn a 20 000-point sphere's 72 patches into 2 600). Duplicates are estimated once instead;
-    a cloud without them keeps every row in place, so its normals do not change. Two stable sorts of
-    the coordinates' bits (no float comparison of the rows; +0.0 folds -0.0 in)."""
+    a cloud without them keeps every row in place, so its normals do not change. Stable sorts of the
+    coordinates' bits, one per axis (no float comparison of the rows; +0.0 folds -0.0 in)."""
     n = xyz.shape[0]
-    bits = (xyz + 0.0).view(torch.int32).long() & 0xFFFFFFFF
-    order = torch.sort(bits[:, 2], stable=True).indices
-    order = order[torch.sort((bits[order, 0] << 32) | bits[order, 1], stable=True).indices]
+    bits = (xyz + 0.0).view(_SAME_WIDTH_INT[xyz.dtype])
+    order = torch.arange(n, device=xyz.device)
+    for axis in (2, 1, 0):  # last key first: equal rows end up side by side, in row order
+        order = order[torch.sort(bits[order, axis], stable=True).indices]
     run = bits[order]
     starts = torch.ones(n, dtype=torch.bool, device=xyz.device)
     starts[1:] = (run[1:] != run[:-1]).any(1)
