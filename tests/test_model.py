@@ -89,6 +89,14 @@ def test_config_round_trip_and_errors():
         MSECNet(256, backbone="dgcnn", interpolation="gradual")
     with pytest.raises(ValueError, match="edge_only"):
         MSECNet(256, conditioning="edge_only", interpolation="gradual")
+    # numpy integers were refused for d_fused but kept as numpy scalars elsewhere, which made weights
+    # files that the weights-only loader could not read; bools, floats and text failed inside torch
+    cfg = MSECNetConfig(d_fused=np.int64(256), num_scales=np.int32(2), msec_stream=np.bool_(True), dropout=np.float32(0.25))
+    assert cfg == MSECNetConfig(d_fused=256, num_scales=2, dropout=0.25)
+    assert all(type(v) in (int, float, bool, str) for v in cfg.to_dict().values())
+    for bad in (dict(d_fused=True), dict(num_scales=2.0), dict(dropout="0.1"), dict(msec_stream="no")):
+        with pytest.raises(ValueError, match=f"{next(iter(bad))} must be"):
+            MSECNetConfig(**bad)
 
 
 def test_bad_input_is_rejected_clearly():

@@ -10,6 +10,7 @@ LeakyReLU(0.2); their concatenation (512) -> Linear+BN+LeakyReLU to 1024, max-po
 patch into a global feature; [local 512, global 1024] -> LBR(1536->256) -> LBR(256->128) = f^b.
 """
 import dataclasses
+import numbers
 from dataclasses import dataclass
 
 import torch
@@ -72,18 +73,25 @@ class MSECNetConfig:
         for name, allowed in _CHOICES.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"MSECNet option {name}={getattr(self, name)!r} is not one of {allowed}")
+        # numpy integers and bools are fine, stored as Python's: a weights file holds plain types only
+        for name in ("d_fused", "num_scales", "backbone_k", "msec_k", "bottleneck_ratio", "dgcnn_k"):
+            value = getattr(self, name)
+            if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"MSECNet option {name} must be a positive integer, got {value!r}")
+            object.__setattr__(self, name, int(value))
+        if self.msec_stream not in (True, False):
+            raise ValueError(f"MSECNet option msec_stream must be True or False, got {self.msec_stream!r}")
+        object.__setattr__(self, "msec_stream", bool(self.msec_stream))
         if not 1 <= self.num_scales <= 4:
             raise ValueError(f"num_scales must be 1..4, got {self.num_scales}")
-        for name in ("d_fused", "backbone_k", "msec_k", "bottleneck_ratio", "dgcnn_k"):
-            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
-                raise ValueError(f"MSECNet option {name} must be a positive integer, got {getattr(self, name)!r}")
         if self.interpolation == "gradual" and self.conditioning == "edge_only":
             raise ValueError("conditioning='edge_only' drops f^b, so the decoder would only feed the stream "
                              "partially; combine it with interpolation='direct'")
         if self.backbone == "dgcnn" and self.interpolation == "gradual":
             raise ValueError("interpolation='gradual' needs the pointnet2 backbone: DGCNN keeps one resolution")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+        if not isinstance(self.dropout, numbers.Real) or isinstance(self.dropout, bool) or not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be a number in [0, 1), got {self.dropout!r}")
+        object.__setattr__(self, "dropout", float(self.dropout))
 
     def to_dict(self):
         return dataclasses.asdict(self)
