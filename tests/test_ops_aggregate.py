@@ -147,6 +147,15 @@ def test_gather_max_argmax_and_ties(device):
     torch.testing.assert_close(values, torch.tensor([[3.0, 5.0], [0.0, 0.0], [2.0, -1.0]], device=device))
     # the first slot wins a tie; -1 where no neighbour is valid
     assert argmax.tolist() == [[1, 0], [-1, -1], [2, 2]]
+    # and takes the whole gradient, in the reference too (its amax used to split it among the tied rows)
+    grads = []
+    for backend in ("native", "reference"):
+        leaf = x.clone().requires_grad_()
+        with mops.use_backend(backend):
+            mops.gather_max(leaf, idx).sum().backward()
+        grads.append(leaf.grad)
+    torch.testing.assert_close(grads[0], torch.tensor([[0.0, 1.0], [1.0, 0.0], [1.0, 1.0]], device=device))
+    torch.testing.assert_close(grads[1], grads[0])
 
 
 def test_gather_max_propagates_nan(device):

@@ -31,7 +31,9 @@ def edge_relu_mean_reference(u, idx):
 def gather_max_reference(x, idx):
     idx = torch.cat([idx, idx.new_full((idx.shape[0], 1), -1)], 1)  # an empty slot keeps k = 0 defined
     nb, valid = _gather(x, idx)
-    out = nb.masked_fill(~valid, float("-inf")).amax(1)
+    masked = nb.masked_fill(~valid, float("-inf"))
+    # the first maximal slot takes the whole gradient, as in the kernels (amax would split it among ties)
+    out = masked.gather(1, masked.argmax(1, keepdim=True)).squeeze(1)
     return torch.where(valid.any(1), out, torch.zeros_like(out))
 
 
