@@ -497,10 +497,11 @@ def write_ply(path, points, normals=None, binary=True, overwrite=False):
     """PLY with x y z [nx ny nz]; binary little endian unless `binary=False`. Coordinates are float
     unless float32 would round them (`coordinate_dtype`): then double."""
     points = coordinate_dtype(points)
+    normals = None if normals is None else np.asarray(normals, dtype=np.float32)
+    _check_cloud(path, points, normals)  # what read_point_cloud would refuse is not written
     props = [(c, points.dtype) for c in "xyz"]
     if normals is not None:
         props += [(c, np.dtype(np.float32)) for c in ("nx", "ny", "nz")]
-        normals = np.asarray(normals, dtype=np.float32)
     table = np.empty(len(points), dtype=[(c, t.newbyteorder("<")) for c, t in props])
     for i, c in enumerate("xyz"):
         table[c] = points[:, i]

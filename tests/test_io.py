@@ -215,6 +215,19 @@ def test_cloud_roundtrip(tmp_path, ext, with_normals):
         assert m is None
 
 
+def test_write_ply_refuses_what_the_reader_would(tmp_path):
+    # write_ply wrote NaN normals and empty clouds that read_point_cloud then refused, and met (n, 2)
+    # normals or a short normals array with an IndexError or a broadcasting error
+    p, n = _cloud(10)
+    for points, normals, why in ((p, np.full((10, 3), np.nan), "point 0 has NaN or Inf normal"),
+                                 (np.zeros((0, 3)), np.zeros((0, 3)), "holds no points"),
+                                 (p, n[:, :2], r"normals have shape \(10, 2\)"),
+                                 (p, n[:4], r"normals have shape \(4, 3\)")):
+        with pytest.raises(io.CloudFormatError, match=why):
+            io.write_ply(tmp_path / "x.ply", points, normals)
+        assert not (tmp_path / "x.ply").exists()
+
+
 def test_ply_ascii_and_big_endian(tmp_path):
     p, n = _cloud(50)
     io.write_ply(tmp_path / "a.ply", p, n, binary=False)
