@@ -263,6 +263,8 @@ def test_cover_candidate_counts_do_not_change_the_normals(model, cloud):
     default = estimate_normals(cloud, **run)
     for counts in ((1, 3), (5, 13), (4096, 4096)):  # many tiny passes, odd sizes, one pass
         np.testing.assert_array_equal(estimate_normals(cloud, cover_candidates=counts, **run), default)
+    for counts in (np.array([5, 13]), torch.tensor([5, 13])):  # their truth value used to be asked
+        np.testing.assert_array_equal(estimate_normals(cloud, cover_candidates=counts, **run), default)
 
 
 def test_same_seed_same_normals_on_each_device(model, cloud, device):

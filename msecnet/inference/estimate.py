@@ -83,8 +83,11 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
         _check_positive(batch_size=batch_size)
     if viewpoint is not None and not oriented:
         raise ValueError("viewpoint orients the normals; pass oriented=True as well")
-    if cover_candidates is not None and np.shape(cover_candidates) != (2,):
-        raise ValueError(f"cover_candidates must be a pair (first, max) of positive integers, got {cover_candidates!r}")
+    if cover_candidates is not None:
+        if np.shape(cover_candidates) != (2,):
+            raise ValueError(f"cover_candidates must be a pair (first, max) of positive integers, got {cover_candidates!r}")
+        # an array's or tensor's truth value is ambiguous below, and a tensor's items are not integers
+        cover_candidates = tuple(c.item() if isinstance(c, torch.Tensor) else c for c in cover_candidates)
     device = _resolve_device(device, model, tensor)
     batch_size = batch_size or default_batch_size(device)
     if PRECISIONS[precision] is not None and device.type != "cuda":
