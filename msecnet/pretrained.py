@@ -23,10 +23,12 @@ def available():
     return sorted(f[:-5] for f in os.listdir(WEIGHTS_DIR) if f.endswith(".json"))
 
 
-def save_weights(model, path, card, half=None):
-    """Write `path` (.pt) and its model card (.json beside it). `half=None` stores float16 only when
-    float32 would exceed 16 MB."""
+def save_weights(model, path, card=None, half=None):
+    """Write `path` (.pt) and its model card (.json beside it; `card`: entries of your own, a dict).
+    `half=None` stores float16 only when float32 would exceed 16 MB. Replaces both files."""
     path = os.fspath(path)
+    if card is not None and not isinstance(card, dict):  # checked before the .pt is written
+        raise TypeError(f"card must be a dict of model-card entries (or None), got {type(card).__name__}")
     # float32 whatever the model's dtype (float64, bfloat16): the card's dtype and the size test count on it
     state = {k: v.detach().cpu().float() if v.is_floating_point() else v.detach().cpu()
              for k, v in model.state_dict().items()}
@@ -40,7 +42,7 @@ def save_weights(model, path, card, half=None):
     if buffer.tell() > MAX_BYTES:
         raise ValueError(f"{path}: weights would take more than 16 MB even in float16")
     atomic_write(path, lambda f: f.write(buffer.getbuffer()), overwrite=True)
-    card = dict(card, file=os.path.basename(path), sha256=file_sha256(path), dtype="float16" if half else "float32")
+    card = dict(card or {}, file=os.path.basename(path), sha256=file_sha256(path), dtype="float16" if half else "float32")
     write_text(os.path.splitext(path)[0] + ".json", json.dumps(card, indent=2), overwrite=True)
     return card
 

@@ -371,6 +371,11 @@ def test_weights_save_from_a_path_and_any_dtype(tmp_path):
         assert {v.dtype for v in stored.values() if v.is_floating_point()} == {torch.float32}
         if dtype == torch.float64:
             torch.testing.assert_close(load_weights(path).state_dict(), expected, rtol=0, atol=0)
+    # a card that is no dict used to fail after the .pt was written, leaving it without its card
+    with pytest.raises(TypeError, match="card must be a dict of model-card entries"):
+        save_weights(model, tmp_path / "listed.pt", card=["note"])
+    assert not (tmp_path / "listed.pt").exists()
+    assert save_weights(model.float(), tmp_path / "plain.pt")["file"] == "plain.pt"  # no card of your own
 
 
 def test_broken_weights_files_name_the_problem(weights_file, tmp_path):
