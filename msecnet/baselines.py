@@ -26,10 +26,12 @@ _CHUNK_ELEMENTS = 1 << 22  # neighbour coordinates per processing chunk (bounds 
 
 
 def _as_points(points, device):
-    if isinstance(points, np.ndarray):
-        points = array_tensor(points)
-    if not isinstance(points, torch.Tensor):
-        raise TypeError(f"points must be a torch.Tensor or numpy array, got {type(points).__name__}")
+    if not isinstance(points, torch.Tensor):  # arrays and nested lists, as estimate_normals takes them
+        array = np.asarray(points)
+        if array.dtype.kind not in "fiub":
+            raise TypeError(f"points must be a numeric (n, 3) array or tensor, got {type(points).__name__} "
+                            f"of dtype {array.dtype}")
+        points = array_tensor(array)
     check_real(points)
     if points.dim() != 2 or points.shape[1] != 3:
         raise ValueError(f"points must have shape (n, 3), got {tuple(points.shape)}")

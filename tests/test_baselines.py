@@ -96,6 +96,10 @@ def test_bad_input_errors():
     bad[3, 1] = np.nan
     with pytest.raises(ValueError, match=r"points contains NaN or Inf coordinates \(first bad rows: \[3\]\)"):
         estimate_normals_classical(bad, "pca", 4)
+    # nested lists are taken as estimate_normals takes them (they used to be refused); text is not
+    torch.testing.assert_close(estimate_normals_classical(p.tolist(), "pca", 4), estimate_normals_classical(p, "pca", 4))
+    with pytest.raises(TypeError, match="points must be a numeric \\(n, 3\\) array or tensor, got list of dtype <U1"):
+        estimate_normals_classical([["a", "b", "c"]] * 10, "pca", 4)
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
