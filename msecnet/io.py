@@ -747,6 +747,10 @@ def write_point_cloud(path, points, normals=None, overwrite=False):
     points = coordinate_dtype(points)
     normals = None if normals is None else np.asarray(normals, dtype=np.float32)
     _check_cloud(path, points, normals)
+    why = _not_unit(normals) if normals is not None and ext in (".txt", ".pts", ".npy") else None
+    if why:  # columns 4-6 are read back as normals only when they are unit vectors (_normal_columns)
+        warnings.warn(f"{path}: the normals are not unit vectors ({why}), so reading this file back will not take "
+                      "columns 4-6 for normals; write .ply, .npz or .xyz to keep them as they are", stacklevel=2)
     # read_point_cloud takes an .xyz's sibling .normals for its normals: the pair writes one, and an
     # .xyz written without normals must not find an old one there
     sibling = os.path.splitext(path)[0] + ".normals"

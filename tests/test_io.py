@@ -4,6 +4,7 @@ import http.server
 import os
 import socket
 import threading
+import warnings
 import zipfile
 
 import numpy as np
@@ -213,6 +214,18 @@ def test_cloud_roundtrip(tmp_path, ext, with_normals):
         np.testing.assert_allclose(m, n, atol=1e-6)
     else:
         assert m is None
+
+
+def test_normals_a_table_would_not_read_back_are_written_with_a_warning(tmp_path):
+    # x y z and normals of length 2 in a .txt or .npy were written silently, then read back without normals
+    p, n = _cloud(10)
+    for name in ("a.txt", "a.npy"):
+        with pytest.warns(UserWarning, match="not unit vectors .*write .ply, .npz or .xyz to keep them"):
+            io.write_point_cloud(tmp_path / name, p, 2 * n)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for name in ("b.txt", "b.ply", "b.npz", "b.xyz"):
+            io.write_point_cloud(tmp_path / name, p, 2 * n if name[-3:] in ("ply", "npz", "xyz") else n)
 
 
 def test_write_ply_refuses_what_the_reader_would(tmp_path):
