@@ -624,6 +624,9 @@ def test_odd_keyword_values_get_clear_errors(numpy_normals, model, cloud):
         estimate_normals(cloud, **{**run, "seed": 1.5})
     with pytest.raises(ValueError, match=r"seed must be an integer .*, got 1180591620717411303424"):
         estimate_normals(cloud, **{**run, "seed": 2 ** 70})
+    for seed in (2 ** 32, -1):  # accepted before, they repeated the covers of seeds 0 and 2**32 - 1
+        with pytest.raises(ValueError, match=rf"seed must be an integer in \[0, 2\*\*32\) .*, got {seed}"):
+            estimate_normals(cloud, **{**run, "seed": seed})
     with pytest.raises(ValueError, match="patch_size must be a positive integer, got 0"):
         estimate_normals(cloud, **{**run, "patch_size": 0})
     with pytest.raises(ValueError, match="batch_size must be a positive integer, got True"):

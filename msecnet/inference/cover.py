@@ -41,8 +41,10 @@ def inner_size(patch_size):
 
 def initial_potential(num_points, seed, device):
     """The seeded tie-breaker, drawn on the CPU so a seed gives the same potentials on every device."""
-    if not _is_integer(seed) or not -2 ** 63 <= seed < 2 ** 64:  # what torch.Generator takes
-        raise ValueError(f"seed must be an integer (it seeds the patch cover's tie-breaker), got {seed!r}")
+    # torch's CPU generator keeps 32 bits of a seed: 2**32 and -1 would repeat the covers of 0 and 2**32 - 1
+    if not _is_integer(seed) or not 0 <= seed < 2 ** 32:
+        raise ValueError(f"seed must be an integer in [0, 2**32) (it seeds the patch cover's tie-breaker), "
+                         f"got {seed!r}")
     gen = torch.Generator().manual_seed(int(seed))
     u = torch.rand(num_points, generator=gen, dtype=torch.float64)
     return (u * (TIE_BREAK_RANGE * POTENTIAL_ONE)).round().long().to(device)

@@ -53,7 +53,7 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
         None = `default_batch_size(device)`: 128 on CUDA, 16 on the CPU.
     merge: "ema" (the authors' sign-aligned moving average, default) or "mean" (the paper's
         sign-aligned mean).
-    seed: seeds the cover's tie-breaker; a seed, precision and device give identical results.
+    seed: seeds the cover's tie-breaker, in [0, 2**32); a seed, precision and device give identical results.
     progress: None shows a bar for long runs on a terminal, True/False forces it on/off.
     oriented: False returns normals up to sign (what MSECNet estimates); True also makes the signs
         consistent and outward (`msecnet.surface.orient.orient_normals`, towards `viewpoint` if given).
