@@ -624,6 +624,8 @@ def test_odd_keyword_values_get_clear_errors(numpy_normals, model, cloud):
         estimate_normals(cloud, **{**run, "seed": 1.5})
     with pytest.raises(ValueError, match=r"seed must be an integer .*, got 1180591620717411303424"):
         estimate_normals(cloud, **{**run, "seed": 2 ** 70})
+    with pytest.raises(TypeError, match="timings must be a dict that receives seconds per stage, got list"):
+        estimate_normals(cloud, **{**run, "timings": []})
     for seed in (2 ** 32, -1):  # accepted before, they repeated the covers of seeds 0 and 2**32 - 1
         with pytest.raises(ValueError, match=rf"seed must be an integer in \[0, 2\*\*32\) .*, got {seed}"):
             estimate_normals(cloud, **{**run, "seed": seed})

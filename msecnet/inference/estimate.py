@@ -88,6 +88,8 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
             raise ValueError(f"cover_candidates must be a pair (first, max) of positive integers, got {cover_candidates!r}")
         # an array's or tensor's truth value is ambiguous below, and a tensor's items are not integers
         cover_candidates = tuple(c.item() if isinstance(c, torch.Tensor) else c for c in cover_candidates)
+    if timings is not None and not isinstance(timings, dict):  # not an AttributeError after the cover
+        raise TypeError(f"timings must be a dict that receives seconds per stage, got {type(timings).__name__}")
     device = _resolve_device(device, model, tensor)
     batch_size = batch_size or default_batch_size(device)
     if PRECISIONS[precision] is not None and device.type != "cuda":
