@@ -157,6 +157,12 @@ def test_errors(device):
         fps(points.cpu(), off.cpu(), soff.cpu(), start=10)
     with pytest.raises(ValueError, match="num_samples must be in"):
         fps_dense(points.view(2, 10, 3), 11)
+    # True sampled one point, 3.0 was blamed on sample_offsets' dtype, start=1.5 met the op's schema error
+    for bad in (True, 3.0):
+        with pytest.raises(ValueError, match=f"num_samples must be an integer >= 0, got {bad}"):
+            fps_dense(points.view(2, 10, 3), bad)
+    with pytest.raises(ValueError, match="start must be an integer >= 0, got 1.5"):
+        fps(points, off, soff, start=1.5)
     with pytest.raises(TypeError, match="dtype torch.int64"):
         fps(points.long(), off, soff)
     if device.type == "cuda":

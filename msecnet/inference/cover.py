@@ -21,11 +21,9 @@ until the next one would not beat b. It stops early where the reference stops, a
 after which every point is covered. One host sync per pass (how many picks, and where the cover is
 complete); 3 passes for 100 000 points with the default candidate counts.
 """
-import numbers
-
 import torch
 
-from ..ops import _backend
+from ..ops import _backend, _checks
 from ..ops._lib import ops, register_fake
 from ..patches import PATCH_SIZE, neighbourhoods
 
@@ -42,7 +40,7 @@ def inner_size(patch_size):
 def initial_potential(num_points, seed, device):
     """The seeded tie-breaker, drawn on the CPU so a seed gives the same potentials on every device."""
     # torch's CPU generator keeps 32 bits of a seed: 2**32 and -1 would repeat the covers of 0 and 2**32 - 1
-    if not _is_integer(seed) or not 0 <= seed < 2 ** 32:
+    if not _checks.is_integer(seed) or not 0 <= seed < 2 ** 32:
         raise ValueError(f"seed must be an integer in [0, 2**32) (it seeds the patch cover's tie-breaker), "
                          f"got {seed!r}")
     gen = torch.Generator().manual_seed(int(seed))
@@ -58,21 +56,10 @@ def potential_increments(dist2, inner):
     return (w * POTENTIAL_ONE).round().long()
 
 
-def _is_integer(value):
-    # numpy integers are fine; True is an int to Python but surely a mistake here
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
-
-
-def _check_positive(**values):
-    for name, value in values.items():
-        if not _is_integer(value) or value < 1:
-            raise ValueError(f"{name} must be a positive integer, got {value!r}")
-
-
 def _check(points, patch_size):
     if not isinstance(points, torch.Tensor) or points.dim() != 2 or points.shape[1] != 3:
         raise ValueError(f"points must be a tensor of shape (n, 3), got {getattr(points, 'shape', type(points))}")
-    _check_positive(patch_size=patch_size)
+    _checks.check_integer("patch_size", patch_size)
     if points.shape[0] < patch_size:
         raise ValueError(f"the cloud has {points.shape[0]} points but a patch needs {patch_size}")
 
@@ -107,7 +94,8 @@ def cover_passes(points, patch_size=PATCH_SIZE, seed=0, first_candidates=512, ma
     order, with their patches' neighbourhoods as `neighbourhoods` gives them (idx (P, k) int64 rows,
     centre first; dist2 (P, k) ascending), so patches can be built without another search."""
     _check(points, patch_size)
-    _check_positive(first_candidates=first_candidates, max_candidates=max_candidates)
+    _checks.check_integer("first_candidates", first_candidates)
+    _checks.check_integer("max_candidates", max_candidates)
     n, inner = points.shape[0], inner_size(patch_size)
     device = points.device
     potential = initial_potential(n, seed, device)

@@ -16,11 +16,11 @@ import numpy as np
 import torch
 
 from ..model import MSECNet
-from ..ops import _backend
+from ..ops import _backend, _checks
 from ..patches import PATCH_SIZE, Patches, patches_from_neighbourhoods
 from ..utils import TooFewPointsError, close_at_count, parse_device, progress as progress_bar
 from . import graphs
-from .cover import _check_positive, cover_passes
+from .cover import cover_passes
 from .merge import MERGES, NormalMerger
 
 PRECISIONS = {"fp32": None, "tf32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
@@ -72,7 +72,7 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
     if model is not None and not isinstance(model, MSECNet):  # any other Module would give garbage, silently
         raise TypeError(f"model must be an MSECNet (msecnet.load_pretrained(name) loads shipped weights by name), "
                         f"got {type(model).__name__}")
-    _check_positive(patch_size=patch_size)
+    _checks.check_integer("patch_size", patch_size)
     tensor, restore = _as_tensor(points)
     _check_points(tensor, patch_size)
     if precision not in PRECISIONS:
@@ -80,7 +80,7 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
     if merge not in MERGES:
         raise ValueError(f"unknown merge {merge!r}; choose one of {sorted(MERGES)}")
     if batch_size is not None:
-        _check_positive(batch_size=batch_size)
+        _checks.check_integer("batch_size", batch_size)
     if viewpoint is not None and not oriented:
         raise ValueError("viewpoint orients the normals; pass oriented=True as well")
     if cover_candidates is not None:

@@ -1,9 +1,22 @@
 """Input checks shared by the ops' Python entry points. Messages name the argument, what was
 wrong and what to do, because these are the errors users see first."""
+import numbers
+
 import torch
 
 _FLOAT_DTYPES_CPU = (torch.float32, torch.float64)
 _FLOAT_DTYPES_CUDA = (torch.float32, torch.float16, torch.bfloat16, torch.float64)
+
+
+def is_integer(value):
+    """An int or a numpy integer (torch takes them); True is an int to Python but surely a mistake."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def check_integer(name, value, minimum=1):
+    if not is_integer(value) or value < minimum:
+        want = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
+        raise ValueError(f"{name} must be {want}, got {value!r}")
 
 
 def check_points(name, points, dims=2, on_device=True):

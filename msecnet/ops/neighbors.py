@@ -8,8 +8,6 @@ No k limit and no N x N matrix: memory is bounded by the output. The distances a
 with respect to query and ref (the picks held fixed, as the reference's sort holds them), so a 3-NN
 interpolation's weights pass gradients to the coordinates on every backend.
 """
-import numbers
-
 import torch
 
 from . import _backend, _checks
@@ -45,7 +43,7 @@ def knn(query, query_offsets, ref, ref_offsets, k):
 
     Under torch.compile the value checks (NaN/Inf, offset contents) are skipped so the graph has no
     breaks; the kernels still check shapes, dtypes, devices and offsets (the CPU kernel NaN/Inf too)."""
-    _check_k(k)
+    _checks.check_integer("k", k)
     if not torch.compiler.is_compiling():
         _check_pair(query, ref, dims=2, on_device=True)
         _checks.check_offsets("query_offsets", query_offsets, query.device, query.shape[0])
@@ -55,12 +53,6 @@ def knn(query, query_offsets, ref, ref_offsets, k):
     if not _backend.native():
         return knn_reference(query, query_offsets, ref, ref_offsets, k)
     return ops().knn(query.contiguous(), query_offsets.contiguous(), ref.contiguous(), ref_offsets.contiguous(), k)
-
-
-def _check_k(k):
-    # numpy integers are fine (torch takes them); True is an int to Python but surely a mistake here
-    if not isinstance(k, numbers.Integral) or isinstance(k, bool) or k <= 0:
-        raise ValueError(f"k must be a positive integer, got {k!r}")
 
 
 def _check_pair(query, ref, dims, on_device):
@@ -78,7 +70,7 @@ def knn_dense_rows(query, ref, k):
     features want, without a round trip through local indices. On CUDA the equal segment sizes
     plan the search on the device, so no call waits for the GPU (and coordinates are not checked for
     NaN/Inf there: see `_checks.check_points`)."""
-    _check_k(k)
+    _checks.check_integer("k", k)
     if not torch.compiler.is_compiling():
         _check_pair(query, ref, dims=3, on_device=False)
     if query.shape[0] != ref.shape[0]:

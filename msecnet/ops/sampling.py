@@ -39,8 +39,7 @@ def _check_fps(points, offsets, sample_offsets, start, on_device):
     _checks.check_offsets("sample_offsets", sample_offsets, points.device)
     if offsets.numel() != sample_offsets.numel():
         raise ValueError(f"offsets has {offsets.numel()} segments but sample_offsets has {sample_offsets.numel()}")
-    if start < 0:
-        raise ValueError(f"start must be a non-negative local index, got {start}")
+    _checks.check_integer("start", start, minimum=0)  # a local index
     if _checks._inspect_values(offsets):
         sizes = torch.diff(offsets, prepend=offsets.new_zeros(1))
         counts = torch.diff(sample_offsets, prepend=sample_offsets.new_zeros(1))
@@ -72,7 +71,8 @@ def fps_dense(points, num_samples, start=0):
     On CUDA nothing waits for the device (no value checks: see `_checks.check_points`)."""
     _checks.check_points("points", points, dims=3, on_device=False)
     batch, n, _ = points.shape
-    if not 0 <= num_samples <= n:
+    _checks.check_integer("num_samples", num_samples, minimum=0)
+    if num_samples > n:
         raise ValueError(f"num_samples must be in [0, {n}] for clouds of {n} points, got {num_samples}")
     offsets = _checks.dense_offsets(batch, n, points.device)
     sample_offsets = _checks.dense_offsets(batch, num_samples, points.device)
