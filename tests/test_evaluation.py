@@ -302,6 +302,14 @@ def test_a_cloud_too_small_for_the_method_is_skipped_and_the_others_are_scored(p
     assert entry["clouds"] == names["testset_low_noise"][1:] and entry["mean_rmse"] > 0
 
 
+def test_predict_normals_refuses_options_its_method_does_not_take():
+    points = np.random.default_rng(0).normal(size=(50, 3))
+    with pytest.raises(ValueError, match="pca takes no model options"):
+        evaluation.predict_normals(points, "pca", 8, patch_size=32)
+    with pytest.raises(ValueError, match="msecnet takes no k .*got k=8"):  # k was ignored without a word
+        evaluation.predict_normals(points, "msecnet", 8)
+
+
 def test_a_list_of_missing_clouds_is_reported_as_missing(protocol_dir, tmp_path, capsys):
     # it used to say that none of the listed clouds "has ground-truth normals"
     root, _ = protocol_dir

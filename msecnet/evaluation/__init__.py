@@ -41,6 +41,8 @@ def predict_normals(points, method, k=None, device=None, query_idx=None, **model
         normals = estimate_normals_classical(points, method, k, query_idx=query_idx, device=device)
         return normals.float().cpu().numpy()
     if method == "msecnet":
+        if k is not None:  # as the classical methods refuse model options: no silent no-op
+            raise ValueError(f"msecnet takes no k (its neighbourhoods are its patches; see patch_size), got k={k!r}")
         from ..inference import estimate_normals  # which centres and scales float64 points itself
         normals = np.asarray(estimate_normals(points, device=device, **model_kwargs), dtype=np.float32)
         return normals if query_idx is None else normals[query_idx]
