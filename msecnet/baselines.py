@@ -9,7 +9,6 @@ baseline scripts (CGAL jet/PCA) add 128 / 256 / 512 / 1024, and the PCA/Jet rows
 papers (MSECNet's Table 1 included) come from those runs; Open3D's examples use 30. Our benchmark
 table runs k = 16, 32, 64, 128, 256 (`benchmarks/bench_baselines.py`).
 """
-import numbers
 
 import numpy as np
 import torch
@@ -106,7 +105,7 @@ def estimate_normals_classical(points, method="pca", k=None, query_idx=None, dev
         raise ValueError(f"unknown classical method {method!r}; choose one of {', '.join(METHODS)}")
     k = DEFAULT_K[method] if k is None else k
     minimum = JET_TERMS if method == "jet" else 3
-    if not isinstance(k, numbers.Integral) or isinstance(k, bool) or k < minimum:  # numpy integers are fine
+    if not _checks.is_integer(k) or k < minimum:  # numpy integers are fine
         raise ValueError(f"{method} needs an integer k >= {minimum} neighbours, got {k!r}")
     points = _as_points(points, device)
     n = points.shape[0]

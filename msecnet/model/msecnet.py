@@ -18,6 +18,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from msecnet import ops
+from msecnet.ops._checks import is_integer
 from .layers import (LBR, AdaptiveLaplacian, Downsample, EdgeConditioning, EdgeConv,
                      MultiScaleFusion, PNConv, RawLaplacian, ResidualBlock, Upsample,
                      drop_eval_weights, feature_knn_rows, global_rows, interpolation, knn_rows, lbr_eval, max_over,
@@ -76,7 +77,7 @@ class MSECNetConfig:
         # numpy integers and bools are fine, stored as Python's: a weights file holds plain types only
         for name in ("d_fused", "num_scales", "backbone_k", "msec_k", "bottleneck_ratio", "dgcnn_k"):
             value = getattr(self, name)
-            if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value < 1:
+            if not is_integer(value) or value < 1:
                 raise ValueError(f"MSECNet option {name} must be a positive integer, got {value!r}")
             object.__setattr__(self, name, int(value))
         if self.msec_stream not in (True, False):
