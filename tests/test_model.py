@@ -169,47 +169,58 @@ def test_hoisted_pnconv_equals_the_plain_layer(c_in, mode, chunk_values, monkeyp
             torch.testing.assert_close(conv(x, nb), expected)
 
 
+def _eval_dtype_and_tolerance(device):
+    """float64 on the CPU; the CUDA kNN takes float32 coordinates, and folding a BatchNorm into its
+    Linear rounds differently from applying it after (~1e-6 relative in float32)."""
+    if device.type == "cuda":
+        return torch.float32, {"rtol": 1e-4, "atol": 1e-5}
+    return torch.float64, {}
+
+
 @pytest.mark.parametrize("grad", [True, False], ids=["autograd", "no_grad"])
-def test_hoisted_upsample_equals_the_plain_layer(grad):
+def test_hoisted_upsample_equals_the_plain_layer(device, grad):
     """Eval mode multiplies the coarse features before interpolating them (the 3-NN weights sum to
     1): the same as LBR on [skip, interpolated coarse], with autograd on (weights folded every time)
     and off (kept weights)."""
+    dtype, tolerance = _eval_dtype_and_tolerance(device)
     torch.manual_seed(4)
-    fine = _patches(2, 41, seed=4, dtype=torch.float64)
+    fine = _patches(2, 41, seed=4, dtype=dtype).to(device)
     coarse_xyz = fine[:, ::3]  # 14 points of each patch
     interp = interpolation(fine, coarse_xyz)
-    up = Upsample(6, 5, 4).double()
-    coarse, skip = torch.randn(28, 6, dtype=torch.float64), torch.randn(82, 5, dtype=torch.float64)
+    up = Upsample(6, 5, 4).to(device, dtype)
+    coarse, skip = torch.randn(28, 6, dtype=dtype, device=device), torch.randn(82, 5, dtype=dtype, device=device)
     up(coarse, skip, interp)  # one training pass moves the BatchNorm's running statistics off their init
     up.eval()
     lbr = up.lbr
     expected = F.relu(lbr.bn(lbr.linear(torch.cat([skip, interp(coarse)], dim=1))))
     with torch.set_grad_enabled(grad):
         for _ in range(2):  # the second call without autograd reads the kept weights
-            torch.testing.assert_close(up(coarse, skip, interp), expected)
+            torch.testing.assert_close(up(coarse, skip, interp), expected, **tolerance)
 
 
 @pytest.mark.parametrize("grad", [True, False], ids=["autograd", "no_grad"])
 @pytest.mark.parametrize("residual", ["separate", "fused"])
 @pytest.mark.parametrize("levels", [(None, 2, 4, 8), (None, None), (2, None, 5)], ids=["pointnet2", "dense", "mixed"])
-def test_hoisted_fusion_equals_the_plain_layer(levels, residual, grad):
-    """Eval mode never concatenates the scales: each coarse scale's share of the entry product runs on
-    its own rows, one interpolation carries them all, the dense scales add theirs. The same as the
-    plain φ / residual LBRs on the concatenation of the interpolated scales; the first scale may be
-    coarse (the bias then rides with it) and dense scales may follow coarse ones."""
+def test_eval_fusion_equals_the_plain_layer(device, levels, residual, grad):
+    """Eval mode on the CPU never concatenates the scales: each coarse scale's share of the entry
+    product runs on its own rows, one interpolation carries them all, the dense scales add theirs (on
+    CUDA: folded LBRs over the concatenation). The same as the plain φ / residual LBRs on the
+    concatenation of the interpolated scales; the first scale may be coarse (the bias then rides with
+    it) and dense scales may follow coarse ones."""
+    dtype, tolerance = _eval_dtype_and_tolerance(device)
     torch.manual_seed(6)
-    fine = _patches(2, 40, seed=6, dtype=torch.float64)
+    fine = _patches(2, 40, seed=6, dtype=dtype).to(device)
     nb = neighbourhood(fine, fine, knn_rows(fine, fine, 5)[0])
     channels = (4, 3, 6, 5)[:len(levels)]
     scales = []
     for c, step in zip(channels, levels):
         if step is None:
-            scales.append((torch.randn(80, c, dtype=torch.float64), None))
+            scales.append((torch.randn(80, c, dtype=dtype, device=device), None))
         else:  # a coarse level of every step-th point of each patch (odd sizes: 20, 10, 8 rows a patch)
             coarse_xyz = fine[:, ::step]
-            scales.append((torch.randn(2 * coarse_xyz.shape[1], c, dtype=torch.float64),
+            scales.append((torch.randn(2 * coarse_xyz.shape[1], c, dtype=dtype, device=device),
                            interpolation(fine, coarse_xyz)))
-    fusion = MultiScaleFusion(channels, 7, residual=residual).double()
+    fusion = MultiScaleFusion(channels, 7, residual=residual).to(device, dtype)
     fusion(scales, nb)  # one training pass moves the BatchNorms' running statistics off their init
     fusion.eval()
     f = torch.cat([s if interp is None else interp(s) for s, interp in scales], dim=1)
@@ -217,7 +228,7 @@ def test_hoisted_fusion_equals_the_plain_layer(levels, residual, grad):
     expected = (fusion.align(f) if residual == "separate" else phi) + fusion.beta(fusion.alpha(phi, nb))
     with torch.set_grad_enabled(grad):
         for _ in range(2):  # the second call without autograd reads the kept weights
-            torch.testing.assert_close(fusion(scales, nb), expected)
+            torch.testing.assert_close(fusion(scales, nb), expected, **tolerance)
 
 
 def test_pnconv_gradients_equal_the_plain_layer_with_duplicate_points():

@@ -351,6 +351,16 @@ def feature_knn_rows(x, batch, k):
 
 # ---- MSEC stream (MSECNET.md §3) ----
 
+def fusion_products_before_interpolation(x):
+    """Whether MultiScaleFusion in eval mode on x's device multiplies each coarse scale on its own rows
+    before interpolating it (`lbr_of_scales_eval`) rather than running φ and the residual's LBR on the
+    concatenated scales. On the CPU the products' flops dominate and it saves a quarter of them. On
+    CUDA the bytes moved do: interpolating and adding the 2·d-wide products took 4.5 ms more of a
+    d1024 call than concatenating 960 channels for two products with their ReLU in the epilogue
+    (H100, 2026-12-21). (Upsample interpolates fewer channels when hoisted, and is on both.)"""
+    return x.device.type == "cpu"
+
+
 class MultiScaleFusion(nn.Module):
     """f^ms = residual + β(α(φ(f))): φ = LBR(c_in -> d), α = PN-conv(d -> d) over the msec
     neighbourhood (space transformation), β = 3 x LBR(d -> d) (channel transformation). The
@@ -359,10 +369,10 @@ class MultiScaleFusion(nn.Module):
 
     f is the concatenation of the scales at the dense rows: forward takes the scales as
     [(features, Interpolation onto the dense rows, or None where they are dense)], in the order of
-    `scale_channels`. In eval mode f is never built: φ and the residual's LBR share one product whose
-    columns split by scale, each coarse scale's share on its own rows (`lbr_of_scales_eval`). For the
-    PointNet++ scales (64 + 128 + 256 + 512 channels at 1, 1/2, 1/4, 1/8 of the rows) that is a
-    quarter of the product."""
+    `scale_channels`. In eval mode on the CPU f is never built: φ and the residual's LBR share one
+    product whose columns split by scale, each coarse scale's share on its own rows
+    (`lbr_of_scales_eval`, `fusion_products_before_interpolation`). For the PointNet++ scales (64 +
+    128 + 256 + 512 channels at 1, 1/2, 1/4, 1/8 of the rows) that is a quarter of the product."""
 
     def __init__(self, scale_channels, d, space=True, channel=True, residual="separate"):
         super().__init__()
@@ -374,7 +384,7 @@ class MultiScaleFusion(nn.Module):
         self.align = LBR(c_in, d) if residual == "separate" else None
 
     def forward(self, scales, nb):
-        if self.training:
+        if self.training or not fusion_products_before_interpolation(scales[0][0]):
             f = concat_at_dense_rows(scales)
             fused = self.phi(f)
             residual = self.align(f) if self.align is not None else fused
