@@ -42,6 +42,16 @@ def progress(iterable=None, total=None, desc=None, disable=None, unit="it"):
     return tqdm(iterable, total=total, desc=desc, disable=disable, unit=unit, dynamic_ncols=True)
 
 
+def progress_write(message):
+    """A line on stderr that does not tear a live progress bar (tqdm.write when tqdm is installed)."""
+    try:
+        from tqdm.auto import tqdm
+    except ImportError:
+        print(message, file=sys.stderr, flush=True)
+        return
+    tqdm.write(message, file=sys.stderr)
+
+
 def close_at_count(bar):
     """Closes a bar whose total was an estimate at the count it reached, so that it ends full."""
     if getattr(bar, "total", None) is not None and not bar.disable:

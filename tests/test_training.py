@@ -380,3 +380,121 @@ def test_resume_refuses_other_clouds_with_the_same_number_of_points(data_dir, tm
                                          r"\(only in the checkpoint: \['sphere_a'\]; only here: \['sphere_x'\]\); "
                                          r"resume with the run's data"):
         Trainer(_config(str(other), tmp_path / "run", max_steps=2, val_list=""), resume=True)
+
+
+def test_far_from_origin_clouds_give_the_patches_of_the_centred_cloud(data_dir):
+    """The clouds are centred and scaled in float64 before float32: at UTM-sized coordinates the raw
+    float32 values merge points and garble the patches."""
+    shape = io.read_pcpnet_shape(data_dir, "sphere_a", fields=("normals",))
+    normals = torch.from_numpy(shape.normals)
+    near = PackedClouds(["a"], [shape.points.astype(np.float64)], [normals], "cpu")
+    far = PackedClouds(["a"], [shape.points.astype(np.float64) + [5e5, 5e6, 100.0]], [normals], "cpu")
+    ops.set_backend(_backend())
+    centers = torch.tensor([3, 700, 1499])
+    (xyz_near, gt_near, _), (xyz_far, gt_far, _) = near.patches(centers, PATCH), far.patches(centers, PATCH)
+    torch.testing.assert_close(xyz_far, xyz_near, atol=1e-5, rtol=0)
+    torch.testing.assert_close(gt_far, gt_near, atol=1e-4, rtol=0)
+
+
+def _log(run_dir):
+    with open(os.path.join(run_dir, "log.jsonl")) as f:
+        return [json.loads(line) for line in f]
+
+
+def test_a_signal_stops_after_the_step_with_a_checkpoint_that_resumes(data_dir, tmp_path, monkeypatch):
+    """Ctrl-C (SIGINT) or SIGTERM during a step: the loop finishes it, saves `last` and stops; --resume
+    then gives the uninterrupted run's weights."""
+    import signal
+    straight = tmp_path / "straight"
+    train(_config(data_dir, straight, max_steps=6))
+    run = tmp_path / "interrupted"
+    trainer = Trainer(_config(data_dir, run, max_steps=6, log_every=100))
+    step = trainer._train_step
+
+    def interrupted_at_step_3(xyz, gt):
+        if trainer.step == 2:
+            os.kill(os.getpid(), signal.SIGINT)
+        return step(xyz, gt)
+
+    monkeypatch.setattr(trainer, "_train_step", interrupted_at_step_3)
+    summary = trainer.run()
+    assert summary["reason"] == "interrupted" and summary["step"] == 3
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler   # the handler is put back
+    assert train(_config(data_dir, run, max_steps=6), resume=True)["step"] == 6
+    a, b = _weights(straight), _weights(run)
+    assert all(torch.equal(a[name], b[name]) for name in a)
+
+
+def test_the_clock_is_read_every_step_and_a_finished_run_says_done(data_dir, tmp_path):
+    """--time-limit stops after the step it is spent in, not at the next log step; a limit spent on the
+    run's last step still reports 'done'."""
+    summary = train(_config(data_dir, tmp_path / "run", log_every=100, time_limit=0.0))
+    assert summary["reason"] == "time_limit" and summary["step"] == 1
+    one_step = train(_config(data_dir, tmp_path / "short", epochs=1, centers_per_epoch=4, time_limit=0.0))
+    assert one_step["reason"] == "done" and one_step["step"] == one_step["total_steps"] == 1
+
+
+@pytest.mark.parametrize("option,value", [("time_limit", -1.0), ("time_limit", float("nan")),
+                                          ("checkpoint_minutes", -0.5), ("seed", 2 ** 40), ("seed", -1)])
+def test_budgets_and_seeds_out_of_range_are_refused(data_dir, tmp_path, option, value):
+    with pytest.raises(ValueError, match=f"--{option.replace('_', '-')}"):
+        _config(data_dir, tmp_path / "run", **{option: value})
+
+
+def test_records_of_an_epoch_end_step_carry_its_own_epoch_and_rate(data_dir, tmp_path):
+    """Step 4 ends epoch 0: its train record says epoch 0 and the rate it trained at, though the
+    epoch's end has moved both on before the record is written."""
+    train(_config(data_dir, tmp_path / "run", max_steps=5))
+    records = {r["step"]: r for r in _log(tmp_path / "run") if r["event"] == "train"}
+    assert records[4]["epoch"] == 0 and records[4]["lr"] == records[1]["lr"] == 2e-3
+    assert records[5]["epoch"] == 1 and records[5]["lr"] < 2e-3
+
+
+def test_a_nan_validation_loss_is_never_the_best(data_dir, tmp_path, monkeypatch):
+    losses = iter([float("nan"), 0.9, 0.8])
+    monkeypatch.setattr(Trainer, "validate", lambda self: {"val_loss": next(losses), "val_rmse_deg": 1.0})
+    summary = train(_config(data_dir, tmp_path / "run"))
+    assert summary["best_epoch"] == 3 and summary["best_val_loss"] == 0.8
+    assert [r["best"] for r in _log(tmp_path / "run") if r["event"] == "epoch"] == [False, True, True]
+
+
+def test_a_non_finite_training_loss_stops_the_run_and_keeps_the_last_checkpoint(data_dir, tmp_path, monkeypatch):
+    run = tmp_path / "run"
+    train(_config(data_dir, run, max_steps=2))
+    trainer = Trainer(_config(data_dir, run), resume=True)
+    monkeypatch.setattr(trainer, "_train_step", lambda xyz, gt: torch.tensor(float("nan"), dtype=torch.float64))
+    with pytest.raises(FloatingPointError, match="step 3"):
+        trainer.run()
+    assert ckpt.read_index(os.path.join(run, "checkpoints", "last"))["step"] == 2
+    assert _log(run)[-1]["reason"] == "non_finite_loss"
+
+
+def test_resume_drops_the_records_logged_after_its_checkpoint(data_dir, tmp_path):
+    """A run killed after its last checkpoint had logged further steps: resuming trains them again, and
+    the log keeps each step's record once."""
+    run = tmp_path / "run"
+    train(_config(data_dir, run, max_steps=2))
+    with open(os.path.join(run, "log.jsonl"), "a") as f:  # what a killed run had logged past step 2
+        for step in (3, 4):
+            f.write(json.dumps({"event": "train", "step": step, "epoch": 0, "loss": 1.0}) + "\n")
+    train(_config(data_dir, run, max_steps=4), resume=True)
+    steps = [r["step"] for r in _log(run) if r["event"] == "train"]
+    assert steps == [1, 2, 3, 4]
+    assert any(r["event"] == "log_cut" and r["dropped_records"] == 2 for r in _log(run))
+
+
+def test_a_run_that_failed_before_its_first_step_can_start_afresh(data_dir, tmp_path, monkeypatch):
+    run = tmp_path / "run"
+    trainer = Trainer(_config(data_dir, run))
+    monkeypatch.setattr(trainer, "_train_step", lambda xyz, gt: (_ for _ in ()).throw(RuntimeError("boom")))
+    with pytest.raises(RuntimeError, match="boom"):
+        trainer.run()
+    assert train(_config(data_dir, run, max_steps=1))["step"] == 1   # only a start record was logged
+
+
+def test_a_damaged_checkpoint_index_is_named(tmp_path):
+    directory = tmp_path / "last"
+    directory.mkdir()
+    (directory / "index.json").write_text('{"format": "msecnet')
+    with pytest.raises(ValueError, match="index.json is damaged"):
+        ckpt.read_index(str(directory))

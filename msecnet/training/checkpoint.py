@@ -67,8 +67,12 @@ def read_index(directory):
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no checkpoint in {directory} (its {INDEX} is missing)")
     with open(path) as f:
-        index = json.load(f)
-    if index.get("format") != FORMAT:
+        try:
+            index = json.load(f)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path} is damaged ({exc}); the checkpoint cannot be read, resume from another "
+                             "one or start a new run") from None
+    if not isinstance(index, dict) or index.get("format") != FORMAT:
         raise ValueError(f"{path} is not an msecnet training checkpoint ({FORMAT})")
     return index
 
@@ -163,7 +167,7 @@ def export_weights(checkpoint_dir, out_path, card=None):
         "model": {"d_fused": state["model_config"].get("d_fused"),
                   "parameters": sum(p.numel() for p in model.parameters() if p.requires_grad)},
         "data": {"dir": os.path.abspath(cfg["data_dir"]), "train_list": cfg["train_list"],
-                 "train_clouds": state["data"]["train_clouds"], "val_list": cfg["val_list"],
+                 "train_clouds": state["data"]["train_clouds"], "val_list": state["data"].get("val_list", cfg["val_list"]),
                  "val_clouds": state["data"]["val_clouds"]},
         "protocol": {k: cfg[k] for k in ("epochs", "batch_size", "centers_per_epoch", "patch_size", "lr",
                                          "lr_min", "weight_decay", "precision", "seed")}
@@ -171,7 +175,7 @@ def export_weights(checkpoint_dir, out_path, card=None):
                        "world_size": state.get("world_size", 1)},
         "epochs_done": state["epoch"], "epochs_planned": cfg["epochs"], "steps": state["step"],
         "checkpoint": os.path.basename(os.path.normpath(directory)),
-        "commit": state.get("commit") or git_commit(),
+        "commit": state.get("commit"),  # the training's; None where it ran outside a git checkout
         "final_train_loss": history.get("train_loss"),
         "final_val_loss": history.get("val_loss"), "final_val_rmse_deg": history.get("val_rmse_deg"),
         "best_val_loss": history.get("best_val_loss"), "best_epoch": history.get("best_epoch"),

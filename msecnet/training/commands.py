@@ -88,7 +88,7 @@ def _train(args):
     if int(os.environ.get("RANK", "0")) == 0:
         print(json.dumps({k: summary[k] for k in ("reason", "step", "epoch", "total_steps", "train_loss",
                                                   "val_loss", "val_rmse_deg")}))
-    return 0
+    return 130 if summary["reason"] == "interrupted" else 0  # a signal's stop, checkpoint saved: the shell's code
 
 
 def parse_model_options(items):

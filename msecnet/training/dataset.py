@@ -8,6 +8,7 @@ import torch
 
 from .. import io
 from ..data import pcpnet
+from ..inference.estimate import normalised
 from ..ops._checks import segment_offsets
 from ..patches import PATCH_SIZE, extract_patches
 
@@ -47,7 +48,9 @@ class PackedClouds:
             raise ValueError("no clouds given")
         sizes = [len(p) for p in points]
         self.names = list(names)
-        self.points = torch.cat([torch.as_tensor(p, dtype=torch.float32) for p in points]).to(device)
+        # each cloud centred and scaled in float64 before float32, as inference does (`normalised`): the
+        # raw float32 coordinates of a far-from-origin scan (UTM) merge points and garble its patches
+        self.points = torch.cat([normalised(p, "cpu") for p in points]).to(device)
         self.normals = torch.cat([torch.as_tensor(n, dtype=torch.float32) for n in normals]).to(device)
         self.offsets = segment_offsets(sizes, device)
         self.num_points = sum(sizes)
@@ -66,7 +69,8 @@ class PackedClouds:
             length = torch.linalg.vector_norm(torch.from_numpy(shape.normals), dim=1)
             if not bool((length > 1e-6).all()):
                 bad = int((length <= 1e-6).nonzero()[0])
-                raise ValueError(f"cloud {name!r}: normal {bad} has zero length; repair its .normals file")
+                raise ValueError(f"cloud {name!r}: the normal on line {bad + 1} of its .normals file has zero "
+                                 "length; repair the file")
             points.append(shape.points)
             normals.append(torch.from_numpy(shape.normals) / length.unsqueeze(1))
         return cls(names, points, normals, device)

@@ -8,8 +8,11 @@ continues it exactly: the same weights as a run that was never interrupted."""
 import contextlib
 import dataclasses
 import json
+import math
 import os
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Optional
@@ -21,7 +24,7 @@ from .. import ops
 from ..data import pcpnet
 from ..model import MSECNet, MSECNetConfig, normal_loss
 from ..patches import PATCH_SIZE
-from ..utils import progress
+from ..utils import progress, progress_write
 from . import checkpoint as ckpt
 from .dataset import CENTERS_PER_EPOCH, TRAIN_LIST, VAL_LIST, EpochSampler, PackedClouds, ValidationSet, check_held_out
 
@@ -73,6 +76,16 @@ class TrainConfig:
             value = getattr(self, name)
             if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
                 raise ValueError(f"{name} (--{name.replace('_', '-')}) must be a positive integer, got {value!r}")
+        # torch.Generator keeps 64 bits, and the sampler's streams are seed * 1 000 003 + epoch
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2 ** 32:
+            raise ValueError(f"seed (--seed) must be an integer in [0, 2**32), got {self.seed!r}")
+        self.data_dir = os.path.abspath(self.data_dir)  # the model card names the data wherever it is exported
+        for name in ("time_limit", "checkpoint_minutes"):  # minutes (0: at once); NaN would never be reached
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
+                                      or math.isnan(value) or value < 0):
+                raise ValueError(f"{name} (--{name.replace('_', '-')}) must be a number of minutes >= 0, "
+                                 f"got {value!r}")
 
     def model_config(self):
         return MSECNetConfig(**dict(self.model_options, d_fused=self.d_fused))
@@ -145,16 +158,20 @@ class Trainer:
             raise FileNotFoundError(f"nothing to resume: {last} holds no checkpoint")
         # a run stopped before its first last checkpoint (saved on the clock) leaves a log and maybe a
         # best checkpoint: a fresh start would append to the one and overwrite the other
-        if not resume and (os.path.exists(self.log_path)
-                           or ckpt.checkpoint_exists(os.path.join(self.ckpt_dir, "best"))):
+        # best checkpoint: a fresh start would append to the one and overwrite the other. A log of failed
+        # starts only (an error before the first step, say a bad option) holds nothing to lose.
+        if not resume and (ckpt.checkpoint_exists(os.path.join(self.ckpt_dir, "best"))
+                           or _logged_events(self.log_path) - {"start"}):
             raise FileExistsError(f"{cfg.out} holds a training log but no checkpoint to resume from (the run "
                                   "stopped before its first one); delete the folder or choose a new --out")
         state = ckpt.load_checkpoint(last) if resume else None
         if state is not None:
             self._check_protocol(state["train_config"])
+            if self.is_main:
+                self._cut_log_after(state["step"])
 
         self.train_data = PackedClouds.from_list(cfg.data_dir, cfg.train_list, self.device, cfg.patch_size)
-        self.val, val_names = self._validation_set()
+        self.val, val_names, val_list = self._validation_set()
         self.sampler = EpochSampler(self.train_data.num_points, cfg.centers_per_epoch, cfg.batch_size, cfg.seed,
                                     self.rank, self.world_size, self.device)
 
@@ -171,7 +188,7 @@ class Trainer:
         self.epoch_loss = torch.zeros(2, dtype=torch.float64, device=self.device)  # (sum, steps) this epoch
         self.elapsed_before = 0.0
         self.commit = ckpt.git_commit() if self.is_main else None
-        self.data_names = {"train_clouds": self.train_data.names, "val_clouds": val_names}
+        self.data_names = {"train_clouds": self.train_data.names, "val_clouds": val_names, "val_list": val_list}
         torch.manual_seed(cfg.seed * 7919 + self.rank + 1)  # per-rank dropout streams
         if state is not None:
             self._load_state(state)
@@ -229,12 +246,12 @@ class Trainer:
         if not name:
             if self.is_main:
                 print("msecnet train: no validation list; training without validation (best = last)", file=sys.stderr)
-            return None, []
+            return None, [], None
         clouds = PackedClouds.from_list(cfg.data_dir, name, self.device, cfg.patch_size)
         check_held_out(cfg.data_dir, self.train_data.names, clouds.names)
         val = ValidationSet(clouds, cfg.val_patches, cfg.batch_size // self.world_size, cfg.patch_size,
                             seed=cfg.seed + 1, rank=self.rank, world_size=self.world_size)
-        return val, clouds.names
+        return val, clouds.names, name
 
     def _check_protocol(self, saved):
         mine = dataclasses.asdict(self.config)
@@ -309,6 +326,21 @@ class Trainer:
         with open(self.log_path, "a") as f:
             f.write(json.dumps(record) + "\n")
 
+    def _cut_log_after(self, step):
+        """Drop the records of steps after the checkpoint being resumed (a run killed after it had
+        logged them): they are trained again, and would otherwise appear twice."""
+        if not os.path.exists(self.log_path):
+            return
+        with open(self.log_path) as f:
+            lines = f.readlines()
+        kept = [line for line in lines if json.loads(line).get("step", 0) <= step]
+        if len(kept) < len(lines):
+            tmp = self.log_path + ".tmp"
+            with open(tmp, "w") as f:
+                f.writelines(kept)
+            os.replace(tmp, self.log_path)
+            self.log({"event": "log_cut", "step": step, "dropped_records": len(lines) - len(kept)})
+
     def _elapsed(self):
         return time.perf_counter() - self._started
 
@@ -321,9 +353,10 @@ class Trainer:
 
     def _decide(self, checkpoint_due, stop_due):
         """Rank 0's wall-clock decisions, shared so every rank takes the same branch."""
+        if not self.distributed:
+            return checkpoint_due, stop_due
         flags = torch.tensor([checkpoint_due, stop_due], dtype=torch.int32, device=self.device)
-        if self.distributed:
-            dist.broadcast(flags, 0)
+        dist.broadcast(flags, 0)
         return bool(flags[0]), bool(flags[1])
 
     # ------------------------------------------------------------------------------------- loop
@@ -352,8 +385,10 @@ class Trainer:
         self.epoch_loss.zero_()
         metrics = self.validate()
         self.history.update(train_loss=train_loss, **metrics)
-        improved = bool(metrics) and (self.history["best_val_loss"] is None
-                                      or metrics["val_loss"] < self.history["best_val_loss"])
+        best = self.history["best_val_loss"]
+        # a NaN loss is never best, and one recorded as best (by an older run) is beaten by any number
+        improved = bool(metrics) and math.isfinite(metrics["val_loss"]) and (
+            best is None or not math.isfinite(best) or metrics["val_loss"] < best)
         if improved:
             self.history.update(best_val_loss=metrics["val_loss"], best_epoch=epoch)
         self.log({"event": "epoch", "epoch": epoch, "step": self.step, "train_loss": train_loss,
@@ -362,8 +397,8 @@ class Trainer:
         if self.is_main and self.config.show_progress is not False:
             val = (f", val loss {metrics['val_loss']:.4f}, val centre RMSE {metrics['val_rmse_deg']:.2f} deg"
                    if metrics else "")
-            print(f"epoch {epoch}/{self.config.epochs}: train loss {train_loss:.4f}{val}"
-                  f"{' (best)' if improved else ''}, {self._elapsed() / 60:.1f} min", file=sys.stderr, flush=True)
+            progress_write(f"epoch {epoch}/{self.config.epochs}: train loss {train_loss:.4f}{val}"
+                           f"{' (best)' if improved else ''}, {self._elapsed() / 60:.1f} min")
         if improved:
             self.save("best")
 
@@ -386,8 +421,10 @@ class Trainer:
         running = torch.zeros((), dtype=torch.float64, device=self.device)
         reason = "done"
         saved_now = False
-        with bar:
+        with bar, _stop_signals() as signalled:
             while self.step < target:
+                # the step's epoch and learning rate, before an epoch's end moves both on
+                epoch, lr = self.sampler.epoch, self.optimizer.param_groups[0]["lr"]
                 xyz, gt, _ = self.train_data.patches(self.sampler.next(), cfg.patch_size)
                 loss = self._train_step(xyz, gt)
                 self.step += 1
@@ -402,28 +439,38 @@ class Trainer:
                     paused = time.perf_counter()
                     self._end_epoch()
                     window_start += time.perf_counter() - paused  # patches/s counts training steps only
-                if self.step % cfg.log_every == 0 or self.step == target:
+                logged = self.step % cfg.log_every == 0 or self.step == target
+                if logged:
                     mean = float(self._all_mean(running / window_steps))
                     seconds = time.perf_counter() - window_start
-                    record = {"event": "train", "step": self.step, "epoch": self.sampler.epoch, "loss": mean,
-                              "lr": self.optimizer.param_groups[0]["lr"],
+                    record = {"event": "train", "step": self.step, "epoch": epoch, "loss": mean, "lr": lr,
                               "patches_per_s": round(window_steps * cfg.batch_size / max(seconds, 1e-9), 1),
                               "gpu_mem_mb": _memory_mb(self.device), "elapsed_s": round(self._elapsed(), 1)}
                     self.log(record)
-                    bar.set_postfix(loss=f"{mean:.4f}", epoch=self.sampler.epoch)
+                    bar.set_postfix(loss=f"{mean:.4f}", epoch=epoch)
                     running.zero_()
                     window_start, window_steps = time.perf_counter(), 0
+                    if not math.isfinite(mean):  # the weights are lost: keep the last checkpoint as it is
+                        self.log({"event": "stop", "reason": "non_finite_loss", "step": self.step, "epoch": epoch})
+                        raise FloatingPointError(
+                            f"the training loss is {mean} at step {self.step}: the run diverged or a cloud holds "
+                            f"bad values; nothing after the last checkpoint in {self.ckpt_dir} was saved")
+                # the clock, and a stop asked for by a signal: checked every step by one process (host
+                # values only), at log steps under DDP, where the ranks must agree
+                if logged or not self.distributed:
                     now = time.perf_counter()
-                    due, stop = self._decide(now - last_ckpt >= cfg.checkpoint_minutes * 60,
-                                             cfg.time_limit is not None and self._elapsed() >= cfg.time_limit * 60)
+                    due, stop = self._decide(now - last_ckpt >= cfg.checkpoint_minutes * 60, bool(signalled) or (
+                        cfg.time_limit is not None and self._elapsed() >= cfg.time_limit * 60))
                     if stop:
-                        reason = "time_limit"
+                        reason = "interrupted" if signalled else "time_limit"
                         break
                     if due:
                         self.save("last")
                         last_ckpt, saved_now = time.perf_counter(), True
                         window_start = last_ckpt
-        if reason == "done" and self.step >= target and target < total:
+        if self.step >= total:
+            reason = "done"
+        elif self.step >= target:
             reason = "max_steps"
         if not saved_now:
             self.save("last")
@@ -431,6 +478,43 @@ class Trainer:
                    "total_steps": total, "elapsed_s": round(self._elapsed(), 1), **self.history}
         self.log(summary)
         return summary
+
+
+@contextlib.contextmanager
+def _stop_signals():
+    """SIGINT (Ctrl-C) and SIGTERM ask the loop to stop after the current step and save a last
+    checkpoint, instead of killing it with nothing saved; a second one acts as usual. Yields the list
+    of signals received. Handlers can be installed from the main thread only: elsewhere, none."""
+    received = []
+    if threading.current_thread() is not threading.main_thread():
+        yield received
+        return
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def restore():
+        for s, handler in previous.items():
+            signal.signal(s, handler if handler is not None else signal.SIG_DFL)
+
+    def ask_to_stop(signum, frame):
+        received.append(signum)
+        restore()
+        progress_write(f"msecnet train: {signal.Signals(signum).name}: stopping after this step with a "
+                       "checkpoint (resume with --resume; send it again to stop at once)")
+
+    for s in previous:
+        signal.signal(s, ask_to_stop)
+    try:
+        yield received
+    finally:
+        restore()
+
+
+def _logged_events(path):
+    """The events a training log holds (empty when there is none)."""
+    if not os.path.exists(path):
+        return set()
+    with open(path) as f:
+        return {json.loads(line).get("event") for line in f if line.strip()}
 
 
 def train(config, resume=False):
