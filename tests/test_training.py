@@ -199,6 +199,8 @@ def test_cli_train_resume_and_export(data_dir, tmp_path):
         card = json.load(f)
     assert card["epochs_done"] == 2 and card["epochs_planned"] == 2 and card["description"] == "test clouds"
     assert card["data"]["train_clouds"] == ["sphere_a", "plane_a", "cylinder_a"]
+    # the list the run resolved (its default), and the data folder as an absolute path
+    assert card["data"]["val_list"] == "validationset_whitenoise" and card["data"]["dir"] == os.path.abspath(data_dir)
     assert np.isfinite(card["final_val_loss"]) and card["protocol"]["batch_size"] == 4
     from msecnet.pretrained import load_weights
     model = load_weights(out)
