@@ -183,6 +183,24 @@ def test_bad_input_is_named():
         orient_normals(points[:, :2], points[:, :2])
 
 
+@pytest.mark.parametrize("case", ["one point", "copies of one point", "depth 1", "bool depth", "zero normal"])
+def test_poisson_refuses_what_crashes_open3d(case, monkeypatch):
+    """Open3D segfaults on fewer than 3 distinct points and aborts the process at depth 1: refused before
+    it is imported (so without Open3D too), as is a zero normal, which Open3D takes as 'bad data'."""
+    monkeypatch.setitem(sys.modules, "open3d", None)  # a check that reached Open3D would raise RuntimeError
+    points, normals = sphere(100, np.random.default_rng(0))
+    depth = {"depth 1": 1, "bool depth": True}.get(case, 8)
+    if case == "one point":
+        points, normals = points[:1], normals[:1]
+    elif case == "copies of one point":
+        points, normals = np.repeat(points[:1], 5, axis=0), normals[:5]
+    elif case == "zero normal":
+        normals[4] = 0
+    message = {"depth 1": "depth", "bool depth": "depth", "zero normal": "zero-length"}.get(case, "3 distinct points")
+    with pytest.raises(ValueError, match=message):
+        poisson_reconstruct(points, normals, depth=depth)
+
+
 def test_missing_open3d_names_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "open3d", None)  # makes `import open3d` raise ImportError
     points, normals = sphere(100, np.random.default_rng(0))
@@ -350,14 +368,16 @@ def test_cli_render_refuses_options_it_would_ignore(tmp_path, capsys, options, u
     assert not os.path.exists(tmp_path / "x.png")
 
 
-def test_cli_orient_writes_unit_normals(tmp_path):
+@pytest.mark.parametrize("length", [1e-3, 1e-30])
+def test_cli_orient_writes_unit_normals(tmp_path, length):
     """Normals of any length are oriented (only their signs matter), but `orient` wrote them back
     at that length, and a .txt or .npy table whose columns 4-6 are not unit vectors reads back as a
-    cloud without normals ("has no normals; pass --normals FILE")."""
+    cloud without normals ("has no normals; pass --normals FILE"). 1e-30: its float32 square is 0,
+    so the rescaling runs in float64."""
     rng = np.random.default_rng(7)
     points, outward = sphere(300, rng)
     write_point_cloud(tmp_path / "cloud.xyz", points)
-    np.savetxt(tmp_path / "short.normals", random_flips(outward, rng) * 1e-3)
+    np.savetxt(tmp_path / "short.normals", random_flips(outward, rng) * length)
     out = tmp_path / "oriented.txt"
     assert cli.main(["orient", str(tmp_path / "cloud.xyz"), "--normals", str(tmp_path / "short.normals"),
                      "-o", str(out)]) == 0

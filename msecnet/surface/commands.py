@@ -85,7 +85,9 @@ def run_orient(args):
     start = time.perf_counter()
     oriented = orient_normals(points, normals, k=args.k, viewpoint=args.viewpoint)
     seconds = time.perf_counter() - start
-    oriented = oriented / np.linalg.norm(oriented, axis=1, keepdims=True)  # unit: tables read back as normals
+    # unit (tables are read back as normals), in float64: a float32 normal of length 1e-30 squares to 0
+    oriented = oriented.astype(np.float64)
+    oriented = oriented / np.linalg.norm(oriented, axis=1, keepdims=True)
     write_point_cloud(args.output, points, oriented, overwrite=args.overwrite)
     flipped = int((np.einsum("ij,ij->i", oriented, normals) < 0).sum())
     print(f"oriented {len(points):,} normals in {seconds:.2f} s ({flipped:,} flipped) -> {args.output}")

@@ -38,15 +38,7 @@ def orient_normals(points, normals, k=10, viewpoint=None, neighbors=None):
     from instead of running kNN (e.g. the neighbourhoods of the normal estimation).
     Each connected component of the kNN graph is oriented on its own.
     """
-    pts = _as_numpy("points", points)
-    nrm = _as_numpy("normals", normals)
-    if pts.shape != nrm.shape:
-        raise ValueError(f"points {pts.shape} and normals {nrm.shape} must have the same shape (n, 3)")
-    length = np.linalg.norm(nrm, axis=1)
-    if np.any(length == 0):
-        bad = np.flatnonzero(length == 0)[:5].tolist()
-        raise ValueError(f"normals has zero-length rows (first: {bad}); a zero vector has no orientation")
-    unit = nrm / length[:, None]
+    pts, unit = cloud_and_unit_normals(points, normals)
     if viewpoint is not None:
         signs = _signs_towards(pts, unit, viewpoint)
     else:
@@ -179,6 +171,19 @@ def _knn_rows(query, k):
     offsets = torch.tensor([m], dtype=torch.int32, device=query.device)
     idx, _ = knn(distinct, offsets, distinct, offsets, min(int(k) + 1, m))  # +1: the point itself
     return first_rows[idx[copy_of]].cpu().numpy()
+
+
+def cloud_and_unit_normals(points, normals):
+    """float64 (n, 3) points and their normals scaled to unit length, checked: equal shapes, finite,
+    no zero-length normal (a zero vector has no orientation, and Poisson takes it as bad data)."""
+    pts, nrm = _as_numpy("points", points), _as_numpy("normals", normals)
+    if pts.shape != nrm.shape:
+        raise ValueError(f"points {pts.shape} and normals {nrm.shape} must have the same shape (n, 3)")
+    length = np.linalg.norm(nrm, axis=1)
+    if np.any(length == 0):
+        bad = np.flatnonzero(length == 0)[:5].tolist()
+        raise ValueError(f"normals has zero-length rows (first: {bad}); a zero vector has no orientation")
+    return pts, nrm / length[:, None]
 
 
 def _as_numpy(name, array):

@@ -10,7 +10,7 @@ import numpy as np
 from msecnet.data import mesh as data_mesh
 from msecnet.io import CloudFormatError, atomic_write, coordinate_dtype
 
-from .orient import _as_numpy
+from .orient import cloud_and_unit_normals
 
 INSTALL_HINT = "Poisson reconstruction needs Open3D: install it with `pip install msecnet[recon]`"
 
@@ -31,11 +31,13 @@ def poisson_reconstruct(points, normals, depth=9, trim_quantile=0.0, scale=1.1, 
     below this quantile, with their faces; 0.05-0.1 removes the membranes Poisson stretches over
     holes and open borders.
     """
-    pts, nrm = _as_numpy("points", points), _as_numpy("normals", normals)
-    if pts.shape != nrm.shape:
-        raise ValueError(f"points {pts.shape} and normals {nrm.shape} must have the same shape (n, 3)")
-    if not isinstance(depth, int) or not 1 <= depth <= 16:
-        raise ValueError(f"depth must be an integer octree depth in [1, 16], got {depth!r}")
+    pts, nrm = cloud_and_unit_normals(points, normals)
+    # Open3D crashes the process (a segfault, or an abort for depth 1) on these instead of raising
+    if len(np.unique(pts, axis=0)) < 3:
+        raise ValueError(f"Poisson reconstruction needs at least 3 distinct points, got {len(pts)} point(s) "
+                         f"at {len(np.unique(pts, axis=0))} position(s)")
+    if isinstance(depth, bool) or not isinstance(depth, int) or not 2 <= depth <= 16:
+        raise ValueError(f"depth must be an integer octree depth in [2, 16], got {depth!r}")
     if not 0.0 <= trim_quantile < 1.0:
         raise ValueError(f"trim_quantile must be in [0, 1), got {trim_quantile!r}")
     o3d = open3d_module()
