@@ -163,6 +163,26 @@ def test_official_normals_with_random_flips(shared_dir, name, seed):
     assert agreement >= 0.99, f"{name}: only {agreement:.2%} of the signs agree with the official normals"
 
 
+@pytest.mark.parametrize("noise", [0.0, 0.05, 0.2])
+def test_a_cube_orients_outward_on_every_face(seed, noise):
+    """Across a cube's edges the faces' normals are perpendicular, so their dot product (exactly 0 for
+    exact normals) left each face's sign to chance: 50-83 % outward. The convexity test decides there."""
+    rng = np.random.default_rng(seed)
+    face = rng.integers(0, 6, 20000)
+    axis, side = face // 2, np.where(face % 2, 1.0, -1.0)
+    points = rng.uniform(-1, 1, (20000, 3))
+    points[np.arange(20000), axis] = side
+    outward = np.zeros((20000, 3))
+    outward[np.arange(20000), axis] = side
+    noisy = outward + rng.normal(scale=noise, size=outward.shape)
+    rotation = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    points = points @ rotation.T
+    neighbors = cKDTree(points).query(points, 11)[1]  # 20 000 points: the reference kNN would take 30 s
+    oriented = orient_normals(points, random_flips(noisy, rng) @ rotation.T, neighbors=neighbors)
+    # a face is a sixth of the points: one flipped face would leave ~83 %; noise may flip a point or two
+    assert np.mean(np.einsum("ij,ij->i", oriented, outward @ rotation.T) > 0) >= 0.999
+
+
 def test_bad_input_is_named():
     points = np.random.default_rng(0).normal(size=(50, 3))
     with pytest.raises(ValueError, match="same shape"):

@@ -73,11 +73,34 @@ def propagation_signs(points, unit_normals, neighbors):
 
     # Sign of each point relative to its parent; the seeds' signs are relative to the root.
     relative = np.ones(n + 1, dtype=np.int8)
-    child = np.arange(n)
-    dots = np.einsum("ij,ij->i", unit_normals[child], unit_normals[np.minimum(parent[:n], n - 1)])
-    relative[:n] = np.where(dots < 0, -1, 1)
+    relative[:n] = _relative_signs(points, unit_normals, np.minimum(parent[:n], n - 1))
     relative[seeds] = seed_signs
     return _prefix_product_to_root(relative, parent)[:n]
+
+
+def _certainties(dots, leave_i, leave_j):
+    """How sure each test is of an edge's sign relation, given n_i . n_j and n_i . d, n_j . d (unit
+    normals, d the unit edge): the dot product where the edge runs in both tangent planes, scaled down
+    as it leaves them; the convexity test where it leaves both (across a convex edge both outward
+    normals point away from the other point, across a concave one both towards it)."""
+    abs_i, abs_j = np.abs(leave_i), np.abs(leave_j)
+    return np.abs(dots) * (1 - (abs_i + abs_j) / 2), np.minimum(abs_i, abs_j)
+
+
+def _relative_signs(points, unit_normals, parent):
+    """+1 where a point's normal agrees with its parent's, -1 where one of them must flip, by the more
+    certain of the two tests (`_certainties`): the dot product on smooth parts, the convexity test
+    across sharp edges (a cube's faces, where the dot product is ~0) and thin sheets (whose two sides'
+    outward normals are antiparallel, which the dot product would call a flip)."""
+    n_j = unit_normals[parent]
+    d = points[parent] - points
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), np.finfo(d.dtype).tiny)
+    dots = np.einsum("ij,ij->i", unit_normals, n_j)
+    leave_i, leave_j = np.einsum("ij,ij->i", unit_normals, d), np.einsum("ij,ij->i", n_j, d)
+    by_dot, by_convexity = _certainties(dots, leave_i, leave_j)
+    # consistent normals: n_i . d and n_j . d differ in sign
+    return np.where(by_convexity > by_dot, np.where(leave_i * leave_j > 0, -1, 1),
+                    np.where(dots < 0, -1, 1)).astype(np.int8)
 
 
 def _warn_fragments(labels):
@@ -93,11 +116,11 @@ def _warn_fragments(labels):
 
 
 def _riemannian_graph(points, unit_normals, neighbors):
-    """kNN edges weighted 1 - |n_i . n_j|, plus how far the edge leaves the two tangent planes.
-
-    The second term guards thin parts: across a thin sheet (an ear, a finger) the two sides have
-    antiparallel normals, so 1 - |n_i . n_j| alone is ~0 and invites a wrong flip, but such an edge
-    runs along the normals, while an edge within one side runs in its tangent plane."""
+    """kNN edges weighted 1 - (how sure the surer of `_certainties`' two tests is of their sign
+    relation), so the tree propagates along sure edges: within smooth parts by the dot product, and
+    across a sharp edge or a thin sheet (an ear, a finger: the two sides' normals are antiparallel,
+    which 1 - |n_i . n_j| alone would favour as a wrong flip) where the edge leaves both tangent
+    planes clearly, by the convexity test."""
     n, k = neighbors.shape
     # Row-major (n, k) blocks: no gather for the point's own side, and the rows come out sorted, so
     # the CSR matrix is assembled directly instead of through a COO sort.
@@ -105,11 +128,11 @@ def _riemannian_graph(points, unit_normals, neighbors):
     other = own[np.maximum(neighbors, 0)]  # one gather of (point, normal) rows: random access is the cost
     n_i, n_j = own[:, 3:], other[..., 3:]
     edge = other[..., :3] - own[:, None, :3]
-    length = np.sqrt(np.einsum("ikc,ikc->ik", edge, edge))
-    parallel = np.abs(np.einsum("ic,ikc->ik", n_i, n_j))
-    off_plane = (np.abs(np.einsum("ic,ikc->ik", n_i, edge)) + np.abs(np.einsum("ikc,ikc->ik", n_j, edge)))
-    off_plane /= 2 * np.maximum(length, np.finfo(np.float32).tiny)
-    weights = np.maximum(1.0 - parallel, 0.0) + off_plane + _WEIGHT_FLOOR
+    length = np.maximum(np.sqrt(np.einsum("ikc,ikc->ik", edge, edge)), np.finfo(np.float32).tiny)
+    by_dot, by_convexity = _certainties(np.einsum("ic,ikc->ik", n_i, n_j), np.einsum("ic,ikc->ik", n_i, edge) / length,
+                                        np.einsum("ikc,ikc->ik", n_j, edge) / length)
+    # the tree takes the edges whose sign relation is surest
+    weights = np.maximum(1.0 - np.maximum(by_dot, by_convexity), 0.0) + _WEIGHT_FLOOR
     keep = (neighbors >= 0) & (neighbors != np.arange(n)[:, None])
     indptr = np.concatenate([[0], np.cumsum(keep.sum(1))])
     # Kruskal sees (i, j) and (j, i) as the same undirected edge with the same weight.
