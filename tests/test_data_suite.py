@@ -173,6 +173,17 @@ def test_make_suite_for_more_shapes_keeps_the_shapes_already_there(tmp_path):
     assert "torus_analytic2k" not in suite.make_suite(str(tmp_path), shapes=["sphere_analytic"], **kwargs)["clouds"]
 
 
+def test_make_suite_refuses_a_folder_of_another_size(tmp_path):
+    """A second call with another --points rewrote the lists and suite.json to name only its clouds,
+    leaving the first ones on disk and unlisted."""
+    kwargs = dict(n_eval=100, jobs=1, shapes=["sphere_analytic"], show_progress=False)
+    suite.make_suite(str(tmp_path), n_points=2000, **kwargs)
+    with pytest.raises(FileExistsError, match="2000 points per cloud.*--overwrite"):
+        suite.make_suite(str(tmp_path), n_points=1000, **kwargs)
+    assert io.read_list(str(tmp_path / "list" / "testset_no_noise.txt")) == ["sphere_analytic2k"]
+    replaced = suite.make_suite(str(tmp_path), n_points=1000, overwrite=True, **kwargs)
+    assert replaced["recipe"]["points_per_cloud"] == 1000 and "sphere_analytic1k" in replaced["clouds"]
+
 # sha256 of clouds of the real-size suite: any change to the recipe, the seeds or the writers shows here
 PINNED = {
     "torus_analytic100k_noise_white_1.00e-02": (

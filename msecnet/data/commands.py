@@ -73,7 +73,7 @@ def add_commands(subparsers):
     m.add_argument("--points", type=positive_int, default=suite.N_POINTS, help="points per cloud (default 100000)")
     m.add_argument("--jobs", type=positive_int, default=None, help="worker processes (default: all cores)")
     m.add_argument("--shapes", nargs="+", default=None, help="generate only these shapes")
-    m.add_argument("--overwrite", action="store_true", help="regenerate clouds that already exist")
+    m.add_argument("--overwrite", action="store_true", help="regenerate clouds that already exist (and replace a suite of another size)")
     m.set_defaults(func=run_make_suite)
 
     f = sub.add_parser("fetch-meshes", help="download and cache the suite's CGAL meshes (needs apt-get)")

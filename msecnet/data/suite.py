@@ -379,6 +379,7 @@ def make_suite(out_dir, meshes_dir=None, cache_dir=None, n_points=N_POINTS, n_ev
     """Generate the suite into out_dir (PCPNet layout + list/ + suite.json + README.md). Clouds whose
     files all exist are kept (resume); `shapes` restricts generation to those shape names."""
     start = time.time()
+    _check_same_recipe(out_dir, n_points, n_eval, overwrite)
     planned, lists = suite_plan(n_points)
     clouds = planned
     if shapes:
@@ -436,6 +437,20 @@ def make_suite(out_dir, meshes_dir=None, cache_dir=None, n_points=N_POINTS, n_ev
     readme = _readme(manifest)
     io.atomic_write(os.path.join(out_dir, "README.md"), lambda f: f.write(readme.encode()), overwrite=True)
     return manifest
+
+
+def _check_same_recipe(out_dir, n_points, n_eval, overwrite):
+    """A suite of another size in out_dir: its lists and suite.json would be rewritten to name only the
+    new clouds (the old ones left unlisted on disk). Refused unless `overwrite` says to replace it."""
+    path = os.path.join(out_dir, "suite.json")
+    if overwrite or not os.path.isfile(path):
+        return
+    with open(path) as f:
+        old = json.load(f).get("recipe", {})
+    if (old.get("points_per_cloud"), old.get("eval_indices")) not in ((n_points, n_eval), (None, None)):
+        raise FileExistsError(f"{out_dir} holds a suite of {old.get('points_per_cloud')} points per cloud and "
+                              f"{old.get('eval_indices')} evaluation indices, not {n_points} and {n_eval}: "
+                              "generate into another folder, or pass --overwrite to replace it")
 
 
 def _cloud_files(out_dir, name):
