@@ -320,6 +320,23 @@ def test_render_writes_pictures(tmp_path):
 
 
 
+@pytest.mark.parametrize("n", [3000, 100000])
+def test_point_renders_hide_the_far_side(n):
+    """A sphere's back half coloured apart from its front: the splats must cover the front, so little of
+    the back shows (the silhouette's rim aside). Splats sized by counting pixel-sized voxels stayed 1-2
+    pixels wide, and a 3 000-point render showed about as much back as front."""
+    from msecnet.surface import render
+    points, _ = sphere(n, np.random.default_rng(0))
+    view = (20, 30)
+    front = points @ render._camera(view)[0] > 0
+    colors = np.where(front[:, None], [[1.0, 0.0, 0.0]], [[0.0, 0.0, 1.0]])
+    shown = {}
+    ax = SimpleNamespace(imshow=lambda image, **_: shown.update(image=image.reshape(-1, 3)), set_axis_off=lambda: None)
+    render._draw_cloud(ax, points, colors, view)
+    back, near = (np.all(shown["image"] == c, axis=1).sum() for c in ([0, 0, 1], [1, 0, 0]))
+    assert back < 0.05 * near, (back, near)
+
+
 def test_render_writes_like_the_other_writers(tmp_path, monkeypatch):
     """Pictures went straight to savefig: a missing folder failed after the drawing ("[Errno 2] No
     such file or directory", where orient and reconstruct make it), and an interrupted save left a

@@ -169,12 +169,21 @@ def _draw_cloud(ax, pts, colors, view, pixels=640):
     ax.set_axis_off()
 
 
-def _splat_radius(pts, pixel):
-    """Splat half-width in pixels from the mean point spacing: the surface area is estimated by
-    counting occupied voxels of the pixel size, spacing = sqrt(area / n)."""
-    voxels = np.unique(np.floor((pts - pts.min(0)) / pixel).astype(np.int64), axis=0)
-    spacing = np.sqrt(len(voxels) * pixel * pixel / len(pts))
-    return int(np.clip(np.ceil(1.5 * spacing / pixel), 1, 8))  # random samples leave gaps: overlap
+def _splat_radius(pts, pixel, sample=20000):
+    """Splat half-width in pixels from the point spacing (the median distance to the nearest other
+    point, over a sample), so that neighbouring splats overlap and hide the far side: random samples
+    leave gaps, hence 1.5 spacings. Sparse clouds need wide splats: a count of pixel-sized voxels
+    cannot see a spacing above one pixel."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(pts)
+    probe = pts[np.random.default_rng(0).choice(len(pts), min(sample, len(pts)), replace=False)]
+    distance = tree.query(probe, 2)[0][:, 1]
+    spacing = float(np.median(distance[distance > 0])) if (distance > 0).any() else pixel
+    return int(np.clip(np.ceil(1.5 * spacing / pixel), 1, _MAX_SPLAT))
+
+
+_MAX_SPLAT = 24  # pixels: a few thousand points on a 640-pixel view need ~20
 
 
 def _camera(view):
@@ -187,9 +196,12 @@ def _camera(view):
 
 
 def _frame(ax, pts, view):
-    """Equal scale on all axes around the shape, no axis clutter."""
+    """Equal scale on all axes around the shape, no axis clutter. The limits reach the farthest point
+    from the centre in every direction, so no view cuts a corner off (half the largest extent did,
+    for a box seen obliquely)."""
     lo, hi = pts.min(0), pts.max(0)
-    centre, half = (lo + hi) / 2, max((hi - lo).max() / 2, 1e-12)
+    centre = (lo + hi) / 2
+    half = max(float(np.linalg.norm(pts - centre, axis=1).max()), 1e-12)
     for setter, c in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), centre):
         setter(c - half, c + half)
     ax.set_box_aspect((1, 1, 1), zoom=1.3)
