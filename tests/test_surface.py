@@ -473,6 +473,18 @@ def test_cli_normals_from_a_text_cloud(tmp_path):
         read_normals(tmp_path / "folder.normals", len(points))
 
 
+@pytest.mark.parametrize("kind,expected", [("oriented", None), ("flipped at random", "not consistently oriented"),
+                                           ("inward", "point inward")])
+def test_reconstruct_warns_of_normals_poisson_would_get_wrong(kind, expected, capsys):
+    from msecnet.surface.commands import _warn_if_unoriented
+    rng = np.random.default_rng(3)
+    points, outward = sphere(3000, rng)
+    normals = {"oriented": outward, "flipped at random": random_flips(outward, rng), "inward": -outward}[kind]
+    _warn_if_unoriented(points, normals, k=10)
+    err = capsys.readouterr().err
+    assert (expected is None and err == "") or (expected is not None and expected in err and "--orient" in err)
+
+
 def test_cli_reconstruct(tmp_path, capsys):
     pytest.importorskip("open3d")
     points, outward = sphere(3000, np.random.default_rng(6))

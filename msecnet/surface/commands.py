@@ -1,5 +1,7 @@
 """`msecnet orient`, `msecnet reconstruct` and `msecnet render`."""
+import sys
 import time
+import warnings
 
 import numpy as np
 
@@ -101,12 +103,29 @@ def run_reconstruct(args):
     points, normals = _read_cloud_with_normals(args)
     if args.orient:
         normals = orient_normals(points, normals, k=args.k)
+    else:
+        _warn_if_unoriented(points, normals, args.k)
     start = time.perf_counter()
     vertices, faces, _ = poisson_reconstruct(points, normals, depth=args.depth, trim_quantile=args.trim)
     seconds = time.perf_counter() - start
     write_mesh(args.output, vertices, faces, overwrite=args.overwrite)
     print(f"Poisson depth {args.depth}: {len(vertices):,} vertices, {len(faces):,} triangles in "
           f"{seconds:.1f} s -> {args.output}")
+
+
+def _warn_if_unoriented(points, normals, k, sample=50_000, seed=0):
+    """Poisson given unoriented (or inward) normals writes a broken mesh without a word: compare the
+    normals of a sample of the points with the consistent outward orientation of that sample."""
+    rows = np.random.default_rng(seed).choice(len(points), min(sample, len(points)), replace=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a sparse sample may fragment the graph; only the share matters
+        outward = orient_normals(points[rows], normals[rows], k=k)
+    disagree = float(np.mean(np.einsum("ij,ij->i", outward, normals[rows]) < 0))
+    if disagree > 0.01:
+        what = "point inward" if disagree > 0.9 else "are not consistently oriented"
+        print(f"msecnet reconstruct: warning: {disagree:.0%} of the normals disagree with a consistent outward "
+              f"orientation, so they {what} and the mesh will be wrong; pass --orient (or run msecnet orient "
+              "first)", file=sys.stderr)
 
 
 def run_render(args):
