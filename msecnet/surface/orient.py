@@ -83,8 +83,10 @@ def _certainties(dots, leave_i, leave_j):
     normals, d the unit edge): the dot product where the edge runs in both tangent planes, scaled down
     as it leaves them; the convexity test where it leaves both (across a convex edge both outward
     normals point away from the other point, across a concave one both towards it)."""
-    abs_i, abs_j = np.abs(leave_i), np.abs(leave_j)
-    return np.abs(dots) * (1 - (abs_i + abs_j) / 2), np.minimum(abs_i, abs_j)
+    abs_i, abs_j, parallel = np.abs(leave_i), np.abs(leave_j), np.abs(dots)
+    # the convexity test only where the normals differ (a crease): between nearly parallel normals an
+    # edge leaves the tangent planes through noise or near-duplicate points, not through the surface
+    return parallel * (1 - (abs_i + abs_j) / 2), np.minimum(abs_i, abs_j) * (1 - parallel)
 
 
 def _relative_signs(points, unit_normals, parent):
@@ -93,8 +95,8 @@ def _relative_signs(points, unit_normals, parent):
     across sharp edges (a cube's faces, where the dot product is ~0) and thin sheets (whose two sides'
     outward normals are antiparallel, which the dot product would call a flip)."""
     n_j = unit_normals[parent]
-    d = points[parent] - points
-    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), np.finfo(d.dtype).tiny)
+    d = np.asarray(points[parent] - points, dtype=np.float64)  # integer coordinates too
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), np.finfo(np.float64).tiny)
     dots = np.einsum("ij,ij->i", unit_normals, n_j)
     leave_i, leave_j = np.einsum("ij,ij->i", unit_normals, d), np.einsum("ij,ij->i", n_j, d)
     by_dot, by_convexity = _certainties(dots, leave_i, leave_j)
