@@ -92,8 +92,7 @@ def _certainties(dots, leave_i, leave_j):
 def _relative_signs(points, unit_normals, parent):
     """+1 where a point's normal agrees with its parent's, -1 where one of them must flip, by the more
     certain of the two tests (`_certainties`): the dot product on smooth parts, the convexity test
-    across sharp edges (a cube's faces, where the dot product is ~0) and thin sheets (whose two sides'
-    outward normals are antiparallel, which the dot product would call a flip)."""
+    across creases (a cube's faces, where the dot product is ~0)."""
     n_j = unit_normals[parent]
     d = np.asarray(points[parent] - points, dtype=np.float64)  # integer coordinates too
     d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), np.finfo(np.float64).tiny)
@@ -120,9 +119,9 @@ def _warn_fragments(labels):
 def _riemannian_graph(points, unit_normals, neighbors):
     """kNN edges weighted 1 - (how sure the surer of `_certainties`' two tests is of their sign
     relation), so the tree propagates along sure edges: within smooth parts by the dot product, and
-    across a sharp edge or a thin sheet (an ear, a finger: the two sides' normals are antiparallel,
-    which 1 - |n_i . n_j| alone would favour as a wrong flip) where the edge leaves both tangent
-    planes clearly, by the convexity test."""
+    across a crease where the edge leaves both tangent planes clearly, by the convexity test. An edge
+    across a thin sheet (an ear, a finger) has antiparallel normals, which 1 - |n_i . n_j| alone would
+    favour as a flip, but it runs along the normals, which the dot product's certainty discounts."""
     n, k = neighbors.shape
     # Row-major (n, k) blocks: no gather for the point's own side, and the rows come out sorted, so
     # the CSR matrix is assembled directly instead of through a COO sort.
