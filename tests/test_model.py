@@ -224,8 +224,11 @@ def test_eval_fusion_equals_the_plain_layer(device, levels, residual, grad):
     fusion(scales, nb)  # one training pass moves the BatchNorms' running statistics off their init
     fusion.eval()
     f = torch.cat([s if interp is None else interp(s) for s, interp in scales], dim=1)
-    phi = fusion.phi(f)
-    expected = (fusion.align(f) if residual == "separate" else phi) + fusion.beta(fusion.alpha(phi, nb))
+    def plain(lbr, x):  # not the layer's own eval path, which CUDA's fusion takes
+        return F.relu(lbr.bn(lbr.linear(x)))
+
+    phi = plain(fusion.phi, f)
+    expected = (plain(fusion.align, f) if residual == "separate" else phi) + fusion.beta(fusion.alpha(phi, nb))
     with torch.set_grad_enabled(grad):
         for _ in range(2):  # the second call without autograd reads the kept weights
             torch.testing.assert_close(fusion(scales, nb), expected, **tolerance)

@@ -341,13 +341,15 @@ def test_render_writes_pictures(tmp_path):
 
 
 
-@pytest.mark.parametrize("n", [3000, 100000])
-def test_point_renders_hide_the_far_side(n):
+@pytest.mark.parametrize("n,copies", [(3000, 1), (100000, 1), (3000, 2)])
+def test_point_renders_hide_the_far_side(n, copies):
     """A sphere's back half coloured apart from its front: the splats must cover the front, so little of
     the back shows (the silhouette's rim aside). Splats sized by counting pixel-sized voxels stayed 1-2
-    pixels wide, and a 3 000-point render showed about as much back as front."""
+    pixels wide, and a 3 000-point render showed about as much back as front; copies of each point
+    (1e-6 apart) must not shrink them again."""
     from msecnet.surface import render
     points, _ = sphere(n, np.random.default_rng(0))
+    points = np.concatenate([points + 1e-6 * i for i in range(copies)])
     view = (20, 30)
     front = points @ render._camera(view)[0] > 0
     colors = np.where(front[:, None], [[1.0, 0.0, 0.0]], [[0.0, 0.0, 1.0]])

@@ -500,3 +500,55 @@ def test_a_damaged_checkpoint_index_is_named(tmp_path):
     (directory / "index.json").write_text('{"format": "msecnet')
     with pytest.raises(ValueError, match="index.json is damaged"):
         ckpt.read_index(str(directory))
+
+
+def test_no_checkpoint_holds_the_weights_of_a_non_finite_loss(data_dir, tmp_path, monkeypatch):
+    """The clock may save between log steps: the loss since the last log step is checked first."""
+    run = tmp_path / "run"
+    trainer = Trainer(_config(data_dir, run, log_every=100, checkpoint_minutes=0.0))
+    step = trainer._train_step
+    monkeypatch.setattr(trainer, "_train_step", lambda xyz, gt: step(xyz, gt) if trainer.step < 2
+                        else torch.tensor(float("nan"), dtype=torch.float64))
+    with pytest.raises(FloatingPointError, match="step 3"):
+        trainer.run()
+    assert ckpt.read_index(os.path.join(run, "checkpoints", "last"))["step"] == 2
+
+
+def test_torn_and_blank_log_lines_neither_block_resume_nor_a_fresh_start(data_dir, tmp_path):
+    run = tmp_path / "run"
+    train(_config(data_dir, run, max_steps=2))
+    with open(os.path.join(run, "log.jsonl"), "a") as f:
+        f.write('\n{"event": "train", "step": 3, "lo')                  # a blank line, then a killed write
+    assert train(_config(data_dir, run, max_steps=3), resume=True)["step"] == 3
+    assert all(line.strip() for line in open(os.path.join(run, "log.jsonl")))
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    (fresh / "log.jsonl").write_text('{"event": "start", "st')            # a start torn by a kill
+    assert train(_config(data_dir, fresh, max_steps=1))["step"] == 1
+
+
+def test_an_ignored_signal_stays_ignored(data_dir, tmp_path, monkeypatch):
+    """A background job of a non-interactive shell ignores SIGINT: training must not stop on it."""
+    import signal
+    monkeypatch.setattr(signal, "getsignal", lambda s: signal.SIG_IGN if s == signal.SIGINT else signal.SIG_DFL)
+    installed = {}
+    monkeypatch.setattr(signal, "signal", lambda s, h: installed.__setitem__(s, h))
+    train(_config(data_dir, tmp_path / "run", max_steps=1))
+    assert signal.SIGINT not in installed and signal.SIGTERM in installed
+
+
+def test_resuming_a_run_of_raw_float32_clouds_says_it_is_not_bit_identical(data_dir, tmp_path, capsys):
+    run = tmp_path / "run"
+    train(_config(data_dir, run, max_steps=1))
+    state = ckpt.load_checkpoint(os.path.join(run, "checkpoints", "last"))
+    del state["data"]["points_normalised"]                            # as the runs of older versions
+    ckpt.save_checkpoint(os.path.join(run, "checkpoints", "last"), state, SHARD,
+                         meta={"train_config": state["train_config"]})
+    capsys.readouterr()
+    train(_config(data_dir, run, max_steps=2), resume=True)
+    assert "not bit-identical" in capsys.readouterr().err
+
+
+def test_numpy_seeds_and_minutes_are_taken(data_dir, tmp_path):
+    config = _config(data_dir, tmp_path / "run", seed=np.int64(3), time_limit=np.float32(1.5))
+    assert type(config.seed) is int and config.seed == 3 and type(config.time_limit) is float

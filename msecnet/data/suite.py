@@ -445,8 +445,11 @@ def _check_same_recipe(out_dir, n_points, n_eval, overwrite):
     path = os.path.join(out_dir, "suite.json")
     if overwrite or not os.path.isfile(path):
         return
-    with open(path) as f:
-        old = json.load(f).get("recipe", {})
+    try:
+        with open(path) as f:
+            old = json.load(f).get("recipe", {})
+    except (json.JSONDecodeError, AttributeError):  # damaged: rewritten from the clouds, as `_recorded` does
+        return
     if (old.get("points_per_cloud"), old.get("eval_indices")) not in ((n_points, n_eval), (None, None)):
         raise FileExistsError(f"{out_dir} holds a suite of {old.get('points_per_cloud')} points per cloud and "
                               f"{old.get('eval_indices')} evaluation indices, not {n_points} and {n_eval}: "

@@ -176,10 +176,13 @@ def _splat_radius(pts, pixel, sample=20000):
     cannot see a spacing above one pixel."""
     from scipy.spatial import cKDTree
 
+    # copies and near-copies of a point (closer than a quarter pixel) count once: the spacing is the surface's
+    quarter = pixel / 4
+    pts = (np.unique(np.floor((pts - pts.min(0)) / quarter), axis=0) + 0.5) * quarter
     tree = cKDTree(pts)
     probe = pts[np.random.default_rng(0).choice(len(pts), min(sample, len(pts)), replace=False)]
     distance = tree.query(probe, 2)[0][:, 1]
-    spacing = float(np.median(distance[distance > 0])) if (distance > 0).any() else pixel
+    spacing = float(np.median(distance)) if len(pts) > 1 else pixel
     return int(np.clip(np.ceil(1.5 * spacing / pixel), 1, _MAX_SPLAT))
 
 

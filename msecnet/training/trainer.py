@@ -9,6 +9,7 @@ import contextlib
 import dataclasses
 import json
 import math
+import numbers
 import os
 import signal
 import sys
@@ -23,6 +24,7 @@ import torch.distributed as dist
 from .. import ops
 from ..data import pcpnet
 from ..model import MSECNet, MSECNetConfig, normal_loss
+from ..ops._checks import is_integer
 from ..patches import PATCH_SIZE
 from ..utils import progress, progress_write
 from . import checkpoint as ckpt
@@ -77,15 +79,18 @@ class TrainConfig:
             if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
                 raise ValueError(f"{name} (--{name.replace('_', '-')}) must be a positive integer, got {value!r}")
         # torch.Generator keeps 64 bits, and the sampler's streams are seed * 1 000 003 + epoch
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2 ** 32:
+        if not is_integer(self.seed) or not 0 <= self.seed < 2 ** 32:
             raise ValueError(f"seed (--seed) must be an integer in [0, 2**32), got {self.seed!r}")
+        self.seed = int(self.seed)
         self.data_dir = os.path.abspath(self.data_dir)  # the model card names the data wherever it is exported
         for name in ("time_limit", "checkpoint_minutes"):  # minutes (0: at once); NaN would never be reached
             value = getattr(self, name)
-            if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
-                                      or math.isnan(value) or value < 0):
+            if value is None:
+                continue
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) or math.isnan(value) or value < 0:
                 raise ValueError(f"{name} (--{name.replace('_', '-')}) must be a number of minutes >= 0, "
                                  f"got {value!r}")
+            setattr(self, name, float(value))
 
     def model_config(self):
         return MSECNetConfig(**dict(self.model_options, d_fused=self.d_fused))
@@ -167,8 +172,6 @@ class Trainer:
         state = ckpt.load_checkpoint(last) if resume else None
         if state is not None:
             self._check_protocol(state["train_config"])
-            if self.is_main:
-                self._cut_log_after(state["step"])
 
         self.train_data = PackedClouds.from_list(cfg.data_dir, cfg.train_list, self.device, cfg.patch_size)
         self.val, val_names, val_list = self._validation_set()
@@ -188,10 +191,14 @@ class Trainer:
         self.epoch_loss = torch.zeros(2, dtype=torch.float64, device=self.device)  # (sum, steps) this epoch
         self.elapsed_before = 0.0
         self.commit = ckpt.git_commit() if self.is_main else None
-        self.data_names = {"train_clouds": self.train_data.names, "val_clouds": val_names, "val_list": val_list}
+        # points_normalised: the clouds reach float32 centred and scaled in float64 (not so before 2026-12-21)
+        self.data_names = {"train_clouds": self.train_data.names, "val_clouds": val_names, "val_list": val_list,
+                           "points_normalised": True}
         torch.manual_seed(cfg.seed * 7919 + self.rank + 1)  # per-rank dropout streams
         if state is not None:
             self._load_state(state)
+            if self.is_main:
+                self._cut_log_after(state["step"])
         self.ddp = (torch.nn.parallel.DistributedDataParallel(
             self.model, device_ids=[self.device.index] if self.device.type == "cuda" else None,
             gradient_as_bucket_view=True)
@@ -300,6 +307,10 @@ class Trainer:
         if state["world_size"] != self.world_size and self.is_main:
             print(f"msecnet train: the run was saved with {state['world_size']} processes and resumes with "
                   f"{self.world_size}: same protocol, but not bit-identical to an uninterrupted run", file=sys.stderr)
+        if not state["data"].get("points_normalised") and self.is_main:
+            print("msecnet train: the run was saved by an older msecnet, which gave the network the clouds' "
+                  "raw float32 coordinates; it resumes on clouds centred and scaled in float64 first: same "
+                  "protocol, but not bit-identical to an uninterrupted run", file=sys.stderr)
         rng = state["rng"]
         ckpt.restore_rng_state(rng[self.rank] if self.rank < len(rng) else rng[0])
 
@@ -329,11 +340,8 @@ class Trainer:
     def _cut_log_after(self, step):
         """Drop the records of steps after the checkpoint being resumed (a run killed after it had
         logged them): they are trained again, and would otherwise appear twice."""
-        if not os.path.exists(self.log_path):
-            return
-        with open(self.log_path) as f:
-            lines = f.readlines()
-        kept = [line for line in lines if json.loads(line).get("step", 0) <= step]
+        lines = _log_lines(self.log_path)
+        kept = [line for line, record in lines if record is not None and record.get("step", 0) <= step]
         if len(kept) < len(lines):
             tmp = self.log_path + ".tmp"
             with open(tmp, "w") as f:
@@ -351,13 +359,14 @@ class Trainer:
             tensor /= self.world_size
         return tensor
 
-    def _decide(self, checkpoint_due, stop_due):
-        """Rank 0's wall-clock decisions, shared so every rank takes the same branch."""
+    def _decide(self, *flags):
+        """Flags (checkpoint due, out of time, interrupted) made one for all ranks, so that every rank
+        takes the same branch: set where any rank set it (a signal may reach one rank only)."""
         if not self.distributed:
-            return checkpoint_due, stop_due
-        flags = torch.tensor([checkpoint_due, stop_due], dtype=torch.int32, device=self.device)
-        dist.broadcast(flags, 0)
-        return bool(flags[0]), bool(flags[1])
+            return flags
+        shared = torch.tensor(flags, dtype=torch.int32, device=self.device)
+        dist.all_reduce(shared, op=dist.ReduceOp.MAX)
+        return tuple(bool(f) for f in shared.tolist())
 
     # ------------------------------------------------------------------------------------- loop
     def validate(self):
@@ -421,7 +430,7 @@ class Trainer:
         running = torch.zeros((), dtype=torch.float64, device=self.device)
         reason = "done"
         saved_now = False
-        with bar, _stop_signals() as signalled:
+        with bar, _stop_signals() as signalled:  # through the final save: a signal during it waits for it
             while self.step < target:
                 # the step's epoch and learning rate, before an epoch's end moves both on
                 epoch, lr = self.sampler.epoch, self.optimizer.param_groups[0]["lr"]
@@ -450,56 +459,67 @@ class Trainer:
                     bar.set_postfix(loss=f"{mean:.4f}", epoch=epoch)
                     running.zero_()
                     window_start, window_steps = time.perf_counter(), 0
-                    if not math.isfinite(mean):  # the weights are lost: keep the last checkpoint as it is
-                        self.log({"event": "stop", "reason": "non_finite_loss", "step": self.step, "epoch": epoch})
-                        raise FloatingPointError(
-                            f"the training loss is {mean} at step {self.step}: the run diverged or a cloud holds "
-                            f"bad values; nothing after the last checkpoint in {self.ckpt_dir} was saved")
+                    self._stop_if_not_finite(mean, epoch)
                 # the clock, and a stop asked for by a signal: checked every step by one process (host
                 # values only), at log steps under DDP, where the ranks must agree
                 if logged or not self.distributed:
                     now = time.perf_counter()
-                    due, stop = self._decide(now - last_ckpt >= cfg.checkpoint_minutes * 60, bool(signalled) or (
-                        cfg.time_limit is not None and self._elapsed() >= cfg.time_limit * 60))
-                    if stop:
-                        reason = "interrupted" if signalled else "time_limit"
+                    due, out_of_time, interrupted = self._decide(
+                        now - last_ckpt >= cfg.checkpoint_minutes * 60,
+                        cfg.time_limit is not None and self._elapsed() >= cfg.time_limit * 60, bool(signalled))
+                    if interrupted or out_of_time:
+                        reason = "interrupted" if interrupted else "time_limit"
+                        if interrupted and self.is_main:
+                            progress_write("msecnet train: stopping on a signal after step "
+                                           f"{self.step}; --resume continues from its checkpoint")
                         break
                     if due:
+                        self._stop_if_not_finite(float(running), epoch)  # never a checkpoint of lost weights
                         self.save("last")
                         last_ckpt, saved_now = time.perf_counter(), True
-                        window_start = last_ckpt
-        if self.step >= total:
-            reason = "done"
-        elif self.step >= target:
-            reason = "max_steps"
-        if not saved_now:
-            self.save("last")
+                        window_start += last_ckpt - now
+            if self.step >= total:
+                reason = "done"
+            elif self.step >= target:
+                reason = "max_steps"
+            if not saved_now:
+                if not self.distributed:  # under DDP the last log step checked (a stop comes at one)
+                    self._stop_if_not_finite(float(running), self.sampler.epoch)
+                self.save("last")
         summary = {"event": "stop", "reason": reason, "step": self.step, "epoch": self.sampler.epoch,
                    "total_steps": total, "elapsed_s": round(self._elapsed(), 1), **self.history}
         self.log(summary)
         return summary
+
+    def _stop_if_not_finite(self, loss, epoch):
+        """A NaN or infinite loss means the weights are lost: stop, and leave the last checkpoint as it is."""
+        if math.isfinite(loss):
+            return
+        self.log({"event": "stop", "reason": "non_finite_loss", "step": self.step, "epoch": epoch})
+        raise FloatingPointError(f"the training loss is {loss} at step {self.step}: the run diverged or a cloud "
+                                 f"holds bad values; nothing after the last checkpoint in {self.ckpt_dir} was saved")
 
 
 @contextlib.contextmanager
 def _stop_signals():
     """SIGINT (Ctrl-C) and SIGTERM ask the loop to stop after the current step and save a last
     checkpoint, instead of killing it with nothing saved; a second one acts as usual. Yields the list
-    of signals received. Handlers can be installed from the main thread only: elsewhere, none."""
+    of signals received. Handlers are installed from the main thread only, and not over a signal the
+    process ignores (a background job's SIGINT)."""
     received = []
     if threading.current_thread() is not threading.main_thread():
         yield received
         return
     previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = {s: h for s, h in previous.items() if h is not signal.SIG_IGN}
 
     def restore():
         for s, handler in previous.items():
             signal.signal(s, handler if handler is not None else signal.SIG_DFL)
 
-    def ask_to_stop(signum, frame):
+    def ask_to_stop(signum, frame):  # no printing here: the loop says so when it stops
         received.append(signum)
         restore()
-        progress_write(f"msecnet train: {signal.Signals(signum).name}: stopping after this step with a "
-                       "checkpoint (resume with --resume; send it again to stop at once)")
 
     for s in previous:
         signal.signal(s, ask_to_stop)
@@ -509,12 +529,26 @@ def _stop_signals():
         restore()
 
 
+def _log_lines(path):
+    """(line, record) for each line of a training log (none when there is no log); record is None for
+    a line that does not parse, such as the torn last line of a killed run or a blank one."""
+    if not os.path.exists(path):
+        return []
+    with open(path) as f:
+        lines = f.readlines()
+    out = []
+    for line in lines:
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            record = None
+        out.append((line, record if isinstance(record, dict) else None))
+    return out
+
+
 def _logged_events(path):
     """The events a training log holds (empty when there is none)."""
-    if not os.path.exists(path):
-        return set()
-    with open(path) as f:
-        return {json.loads(line).get("event") for line in f if line.strip()}
+    return {record.get("event") for _, record in _log_lines(path) if record is not None}
 
 
 def train(config, resume=False):
