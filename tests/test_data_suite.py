@@ -173,6 +173,16 @@ def test_make_suite_for_more_shapes_keeps_the_shapes_already_there(tmp_path):
     assert "torus_analytic2k" not in suite.make_suite(str(tmp_path), shapes=["sphere_analytic"], **kwargs)["clouds"]
 
 
+@pytest.mark.parametrize("damaged", [b'{"recipe": ', b"\xff\xfe garbage", b'{"recipe": null}', b"[]",
+                                     b'{"clouds": [], "meshes": 3}'])
+def test_a_damaged_suite_json_is_rewritten(tmp_path, damaged):
+    kwargs = dict(n_points=1000, n_eval=100, jobs=1, shapes=["sphere_analytic"], show_progress=False)
+    first = suite.make_suite(str(tmp_path), **kwargs)
+    (tmp_path / "suite.json").write_bytes(damaged)
+    again = suite.make_suite(str(tmp_path), **kwargs)
+    assert again["generated_now"] == 0 and again["clouds"] == first["clouds"]
+
+
 def test_make_suite_refuses_a_folder_of_another_size(tmp_path):
     """A second call with another --points rewrote the lists and suite.json to name only its clouds,
     leaving the first ones on disk and unlisted."""

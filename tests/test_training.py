@@ -525,6 +525,8 @@ def test_torn_and_blank_log_lines_neither_block_resume_nor_a_fresh_start(data_di
     fresh.mkdir()
     (fresh / "log.jsonl").write_text('{"event": "start", "st')            # a start torn by a kill
     assert train(_config(data_dir, fresh, max_steps=1))["step"] == 1
+    lines = (fresh / "log.jsonl").read_text().splitlines()
+    assert json.loads(lines[1])["event"] == "start"                       # its own start record, whole
 
 
 def test_an_ignored_signal_stays_ignored(data_dir, tmp_path, monkeypatch):

@@ -442,14 +442,7 @@ def make_suite(out_dir, meshes_dir=None, cache_dir=None, n_points=N_POINTS, n_ev
 def _check_same_recipe(out_dir, n_points, n_eval, overwrite):
     """A suite of another size in out_dir: its lists and suite.json would be rewritten to name only the
     new clouds (the old ones left unlisted on disk). Refused unless `overwrite` says to replace it."""
-    path = os.path.join(out_dir, "suite.json")
-    if overwrite or not os.path.isfile(path):
-        return
-    try:
-        with open(path) as f:
-            old = json.load(f).get("recipe", {})
-    except (json.JSONDecodeError, AttributeError):  # damaged: rewritten from the clouds, as `_recorded` does
-        return
+    old = {} if overwrite else _section(_earlier_manifest(out_dir), "recipe")
     if (old.get("points_per_cloud"), old.get("eval_indices")) not in ((n_points, n_eval), (None, None)):
         raise FileExistsError(f"{out_dir} holds a suite of {old.get('points_per_cloud')} points per cloud and "
                               f"{old.get('eval_indices')} evaluation indices, not {n_points} and {n_eval}: "
@@ -468,16 +461,27 @@ def _complete(out_dir, name):
 def _recorded(out_dir, planned, now):
     """({cloud: entry}, {shape: mesh}) of the suite.json an earlier call wrote in out_dir, for the planned
     clouds that this call did not make and whose files are all still there."""
+    earlier = _earlier_manifest(out_dir)
+    entries = {name: entry for name, entry in _section(earlier, "clouds").items()
+               if name in planned and name not in now and isinstance(entry, dict) and _complete(out_dir, name)}
+    shapes = {entry.get("shape") for entry in entries.values()}
+    return entries, {shape: mesh for shape, mesh in _section(earlier, "meshes").items() if shape in shapes}
+
+
+def _earlier_manifest(out_dir):
+    """The suite.json an earlier call wrote in out_dir, or {} where there is none or it is damaged (it is
+    rewritten from the clouds on disk)."""
     try:
         with open(os.path.join(out_dir, "suite.json")) as f:
-            earlier = json.load(f)
-    except (OSError, ValueError):
-        return {}, {}
-    entries = {name: entry for name, entry in earlier.get("clouds", {}).items()
-               if name in planned and name not in now
-               and _complete(out_dir, name)}
-    shapes = {entry["shape"] for entry in entries.values()}
-    return entries, {shape: mesh for shape, mesh in earlier.get("meshes", {}).items() if shape in shapes}
+            manifest = json.load(f)
+    except (OSError, ValueError):  # ValueError: JSON and UTF-8 decoding
+        return {}
+    return manifest if isinstance(manifest, dict) else {}
+
+
+def _section(manifest, key):
+    value = manifest.get(key)
+    return value if isinstance(value, dict) else {}
 
 
 def recipe(n_points=N_POINTS, n_eval=N_EVAL):

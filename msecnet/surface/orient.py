@@ -120,8 +120,9 @@ def _riemannian_graph(points, unit_normals, neighbors):
     """kNN edges weighted 1 - (how sure the surer of `_certainties`' two tests is of their sign
     relation), so the tree propagates along sure edges: within smooth parts by the dot product, and
     across a crease where the edge leaves both tangent planes clearly, by the convexity test. An edge
-    across a thin sheet (an ear, a finger) has antiparallel normals, which 1 - |n_i . n_j| alone would
-    favour as a flip, but it runs along the normals, which the dot product's certainty discounts."""
+    across a thin part (an ear, a finger) has antiparallel normals and runs along them, which the dot
+    product's certainty discounts; but one that crosses a sharp-rimmed sheet (a 2 x 2 x 0.02 plate) at
+    a slant still looks sure, and such plates come out half flipped, as they did before."""
     n, k = neighbors.shape
     # Row-major (n, k) blocks: no gather for the point's own side, and the rows come out sorted, so
     # the CSR matrix is assembled directly instead of through a COO sort.

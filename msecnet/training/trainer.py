@@ -169,6 +169,8 @@ class Trainer:
                            or _logged_events(self.log_path) - {"start"}):
             raise FileExistsError(f"{cfg.out} holds a training log but no checkpoint to resume from (the run "
                                   "stopped before its first one); delete the folder or choose a new --out")
+        if not resume and self.is_main:
+            _end_torn_line(self.log_path)  # a killed start's half line would swallow this run's first record
         state = ckpt.load_checkpoint(last) if resume else None
         if state is not None:
             self._check_protocol(state["train_config"])
@@ -544,6 +546,16 @@ def _log_lines(path):
             record = None
         out.append((line, record if isinstance(record, dict) else None))
     return out
+
+
+def _end_torn_line(path):
+    """Ends the log's last line where a killed write left it without its newline."""
+    if not os.path.isfile(path) or os.path.getsize(path) == 0:
+        return
+    with open(path, "rb+") as f:
+        f.seek(-1, os.SEEK_END)
+        if f.read(1) != b"\n":
+            f.write(b"\n")
 
 
 def _logged_events(path):
