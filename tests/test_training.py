@@ -554,3 +554,21 @@ def test_resuming_a_run_of_raw_float32_clouds_says_it_is_not_bit_identical(data_
 def test_numpy_seeds_and_minutes_are_taken(data_dir, tmp_path):
     config = _config(data_dir, tmp_path / "run", seed=np.int64(3), time_limit=np.float32(1.5))
     assert type(config.seed) is int and config.seed == 3 and type(config.time_limit) is float
+
+
+def test_weights_gone_non_finite_behind_a_finite_loss_are_never_saved(data_dir, tmp_path, monkeypatch):
+    run = tmp_path / "run"
+    trainer = Trainer(_config(data_dir, run, max_steps=3, checkpoint_minutes=0.0))
+    step = trainer._train_step
+
+    def overflowing_at_step_2(xyz, gt):
+        loss = step(xyz, gt)
+        if trainer.step == 1:
+            with torch.no_grad():
+                next(trainer.model.parameters()).fill_(float("inf"))
+        return loss
+
+    monkeypatch.setattr(trainer, "_train_step", overflowing_at_step_2)
+    with pytest.raises(FloatingPointError, match="weights hold NaN or Inf at step 2"):
+        trainer.run()
+    assert ckpt.read_index(os.path.join(run, "checkpoints", "last"))["step"] == 1

@@ -319,6 +319,11 @@ class Trainer:
     def save(self, which):
         """`last` holds the complete state for resuming; `best` only what export needs (the weights and
         the run's records), a third of the size, which matters when checkpoints travel."""
+        # a finite loss does not prove finite weights (an overflowing step): never save lost weights
+        if not bool(torch.stack([torch.isfinite(p).all() for p in self.model.parameters()]).all()):
+            self.log({"event": "stop", "reason": "non_finite_weights", "step": self.step, "epoch": self.sampler.epoch})
+            raise FloatingPointError(f"the weights hold NaN or Inf at step {self.step}: the run diverged; nothing "
+                                     f"after the last checkpoint in {self.ckpt_dir} was saved")
         state = self.state_dict()
         if not self.is_main:
             return
