@@ -10,7 +10,6 @@ LeakyReLU(0.2); their concatenation (512) -> Linear+BN+LeakyReLU to 1024, max-po
 patch into a global feature; [local 512, global 1024] -> LBR(1536->256) -> LBR(256->128) = f^b.
 """
 import dataclasses
-import numbers
 from dataclasses import dataclass
 
 import torch
@@ -18,7 +17,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from msecnet import ops
-from msecnet.ops._checks import is_integer
+from msecnet.ops._checks import is_integer, is_real
 from .layers import (LBR, AdaptiveLaplacian, Downsample, EdgeConditioning, EdgeConv,
                      MultiScaleFusion, PNConv, RawLaplacian, ResidualBlock, Upsample,
                      drop_eval_weights, feature_knn_rows, global_rows, interpolation, knn_rows, lbr_eval, max_over,
@@ -90,7 +89,7 @@ class MSECNetConfig:
                              "partially; combine it with interpolation='direct'")
         if self.backbone == "dgcnn" and self.interpolation == "gradual":
             raise ValueError("interpolation='gradual' needs the pointnet2 backbone: DGCNN keeps one resolution")
-        if not isinstance(self.dropout, numbers.Real) or isinstance(self.dropout, bool) or not 0.0 <= self.dropout < 1.0:
+        if not is_real(self.dropout) or not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be a number in [0, 1), got {self.dropout!r}")
         object.__setattr__(self, "dropout", float(self.dropout))
 

@@ -13,6 +13,11 @@ def is_integer(value):
     return isinstance(value, numbers.Integral) and not isinstance(value, bool)
 
 
+def is_real(value):
+    """A real number, numpy's included; not a bool (a number to Python, surely a mistake)."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
 def check_integer(name, value, minimum=1):
     if not is_integer(value) or value < minimum:
         want = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"

@@ -33,9 +33,10 @@ def poisson_reconstruct(points, normals, depth=9, trim_quantile=0.0, scale=1.1, 
     """
     pts, nrm = cloud_and_unit_normals(points, normals)
     # Open3D crashes the process (a segfault, or an abort for depth 1) on these instead of raising
-    if len(np.unique(pts, axis=0)) < 3:
+    positions = len(np.unique(pts, axis=0))
+    if positions < 3:
         raise ValueError(f"Poisson reconstruction needs at least 3 distinct points, got {len(pts)} point(s) "
-                         f"at {len(np.unique(pts, axis=0))} position(s)")
+                         f"at {positions} position(s)")
     if isinstance(depth, bool) or not isinstance(depth, int) or not 2 <= depth <= 16:
         raise ValueError(f"depth must be an integer octree depth in [2, 16], got {depth!r}")
     if not 0.0 <= trim_quantile < 1.0:

@@ -9,7 +9,6 @@ import contextlib
 import dataclasses
 import json
 import math
-import numbers
 import os
 import signal
 import sys
@@ -24,7 +23,7 @@ import torch.distributed as dist
 from .. import ops
 from ..data import pcpnet
 from ..model import MSECNet, MSECNetConfig, normal_loss
-from ..ops._checks import is_integer
+from ..ops._checks import is_integer, is_real
 from ..patches import PATCH_SIZE
 from ..utils import progress, progress_write
 from . import checkpoint as ckpt
@@ -87,7 +86,7 @@ class TrainConfig:
             value = getattr(self, name)
             if value is None:
                 continue
-            if isinstance(value, bool) or not isinstance(value, numbers.Real) or math.isnan(value) or value < 0:
+            if not is_real(value) or math.isnan(value) or value < 0:
                 raise ValueError(f"{name} (--{name.replace('_', '-')}) must be a number of minutes >= 0, "
                                  f"got {value!r}")
             setattr(self, name, float(value))
