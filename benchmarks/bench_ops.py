@@ -245,31 +245,6 @@ def model_rows(b, device):
         b.row(f"gather_offset_linear {B * N}x16 C=64{tag}", "gather_offset_linear", gol, gol)
         b.row("  (fwd+bwd)", "gather_offset_linear_backward", fwd_bwd(gol, g, offset, weight),
               fwd_bwd(gol, g, offset, weight))
-    pnconv_rows(b, device, idx16s, idx9)
-
-
-def pnconv_rows(b, device, idx16s, idx9):
-    """The eval-mode PN-conv after its hoisted product at the model's shapes: the encoder's k = 16 at
-    64 channels, the MSEC stream's k = 9 at d_fused 256 and 1024 (CUDA only: the CPU takes minutes),
-    against the same three steps unfused (gather_offset_linear, the product, amax) and the reference."""
-    shapes = [(idx16s, 64), (idx9, 256)] + ([(idx9, 1024)] if device.type == "cuda" else [])
-    dtypes = [(torch.float32, "")] + ([(torch.bfloat16, " bf16")] if device.type == "cuda" else [])
-    gen = torch.Generator().manual_seed(1)
-    for idx, c in shapes:
-        for dtype, tag in dtypes:
-            m, k = idx.shape
-            args = [t.to(device, dtype) for t in (torch.randn(m, c, generator=gen), torch.randn(m, k, 3, generator=gen),
-                                                  torch.randn(c, 3, generator=gen),
-                                                  torch.randn(c, c, generator=gen) / c ** 0.5, torch.randn(c, generator=gen))]
-            g, offset, w_offset, weight, bias = args
-            fused = lambda g=g, idx=idx, offset=offset, w_offset=w_offset, weight=weight, bias=bias: ops.pnconv_pool(
-                g, idx, offset, w_offset, weight, bias)
-
-            def steps(g=g, idx=idx, offset=offset, w_offset=w_offset, weight=weight, bias=bias):
-                h = ops.gather_offset_linear(g, idx, offset, w_offset, relu=True).flatten(0, 1)
-                return torch.addmm(bias, h, weight.t()).view(*idx.shape, -1).amax(1).relu_()
-            b.row(f"pnconv_pool {m}x{k} C={c}{tag}", "pnconv_pool", fused, fused)
-            b.row("  (three steps)", "gather_offset_linear", steps, steps)
 
 
 def _knn_peer_args(pts, k, device):

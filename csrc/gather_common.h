@@ -1,9 +1,8 @@
 // Host-side helpers of the feature gathers (interpolate, edge_relu_mean, gather_max,
-// gather_offset_linear, pnconv_pool) shared by their CPU and CUDA launchers: argument checks, the
-// inverse (CSR) map that makes the backward passes deterministic, and pnconv_pool's unfused steps.
+// gather_offset_linear) shared by their CPU and CUDA launchers: argument checks and the inverse
+// (CSR) map that makes the backward passes deterministic.
 #pragma once
 #include <ATen/ATen.h>
-#include <ATen/core/dispatch/Dispatcher.h>
 
 #include <cstdint>
 #include <limits>
@@ -136,16 +135,15 @@ inline void check_gather_max_backward(const at::Tensor& grad_out, const at::Tens
 
 // offset and weight of gather_offset_linear(_backward), checked against `like` (g, or grad_out).
 inline void check_offset_linear(const at::Tensor& idx, const at::Tensor& offset, const at::Tensor& weight,
-                                int64_t channels, const at::Tensor& like, const char* like_name,
-                                const char* weight_name = "weight") {
+                                int64_t channels, const at::Tensor& like, const char* like_name) {
   check_index(idx, like);
   MSECNET_CHECK(offset.dim() == 3 && offset.size(0) == idx.size(0) && offset.size(1) == idx.size(1) &&
                     offset.size(2) == 3,
                 "offset must have shape (m, k, 3) = (", idx.size(0), ", ", idx.size(1), ", 3), got ", offset.sizes());
   MSECNET_CHECK(weight.dim() == 2 && weight.size(0) == channels && weight.size(1) == 3,
-                weight_name, " must have shape (C, 3) = (", channels, ", 3), got ", weight.sizes());
+                "weight must have shape (C, 3) = (", channels, ", 3), got ", weight.sizes());
   check_like(offset, "offset", like, like_name);
-  check_like(weight, weight_name, like, like_name);
+  check_like(weight, "weight", like, like_name);
 }
 
 inline void check_offset_linear_backward(const at::Tensor& grad_out, const at::Tensor& idx, const at::Tensor& offset,
@@ -155,39 +153,6 @@ inline void check_offset_linear_backward(const at::Tensor& grad_out, const at::T
   check_feature_dtype(grad_out, "grad_out");
   check_offset_linear(idx, offset, weight, grad_out.size(2), grad_out, "grad_out");
   check_grad(grad_out, {idx.size(0), idx.size(1), weight.size(0)}, offset);
-}
-
-// pnconv_pool: g (n, C_in), idx (m, k) with k >= 1, offset (m, k, 3), w_offset (C_in, 3), weight
-// (C_out, C_in), bias (C_out), one dtype and device.
-inline void check_pnconv_pool(const at::Tensor& g, const at::Tensor& idx, const at::Tensor& offset,
-                              const at::Tensor& w_offset, const at::Tensor& weight, const at::Tensor& bias) {
-  check_features(g, "g");
-  check_offset_linear(idx, offset, w_offset, g.size(1), g, "g", "w_offset");
-  MSECNET_CHECK(idx.size(1) >= 1, "pnconv_pool takes the max over neighbours, so idx needs k >= 1 columns, got ",
-                idx.sizes());
-  MSECNET_CHECK(weight.dim() == 2 && weight.size(1) == g.size(1), "weight must have shape (C_out, C_in = ", g.size(1),
-                "), got ", weight.sizes());
-  MSECNET_CHECK(bias.dim() == 1 && bias.size(0) == weight.size(0), "bias must have shape (C_out = ", weight.size(0),
-                "), got ", bias.sizes());
-  check_like(weight, "weight", g, "g");
-  check_like(bias, "bias", g, "g");
-  check_index_range(idx, g.size(0));
-}
-
-// pnconv_pool as three steps into out (m, C_out): gather_offset_linear through relu, one matrix
-// product with the bias, then the max over neighbours and relu. The CPU runs it a cache-sized chunk
-// of centres at a time; CUDA where its fused kernel does not apply.
-inline void pnconv_pool_steps(const at::Tensor& g, const at::Tensor& idx, const at::Tensor& offset,
-                              const at::Tensor& w_offset, const at::Tensor& weight, const at::Tensor& bias,
-                              at::Tensor& out) {
-  static const auto first_layer =
-      c10::Dispatcher::singleton()
-          .findSchemaOrThrow("msecnet::gather_offset_linear", "")
-          .typed<at::Tensor(const at::Tensor&, const at::Tensor&, const at::Tensor&, const at::Tensor&, bool)>();
-  const int64_t m = idx.size(0), k = idx.size(1), c_in = g.size(1), c_out = weight.size(0);
-  const at::Tensor h = first_layer.call(g, idx, offset, w_offset, true).view({m * k, c_in});
-  at::amax_out(out, at::addmm(bias, h, weight.t()).view({m, k, c_out}), {1});
-  out.relu_();
 }
 
 }  // namespace msecnet

@@ -31,7 +31,7 @@ TORCH_LIBRARY(msecnet, m) {
   // as knn would return them. Planned from the sizes alone: no device->host sync on CUDA.
   m.def("knn_batched(Tensor query, Tensor ref, int k) -> (Tensor, Tensor)");
 
-  // ---- feature gathers (csrc/{cpu,cuda}/interpolate*, aggregate*, cuda/pnconv.cu) ----
+  // ---- feature gathers (csrc/{cpu,cuda}/interpolate*, aggregate*) ----
   // out[i] = sum_j weight[i, j] * feat[idx[i, j]]  (idx -1 contributes nothing)
   m.def("interpolate(Tensor feat, Tensor idx, Tensor weight) -> Tensor");
   // Adaptive Laplacian: out[i] = mean over valid j of relu(u[idx[i, j]] - u[i]); rows of idx = rows of u.
@@ -44,10 +44,6 @@ TORCH_LIBRARY(msecnet, m) {
   // (g = W_f x computed once per point; weight = W_o, (C, 3)), through relu when `relu` (the
   // eval-mode layer, whose BatchNorm is folded in: one pass over the (m, k, C) rows less). Returns (m, k, C).
   m.def("gather_offset_linear(Tensor g, Tensor idx, Tensor offset, Tensor weight, bool relu=False) -> Tensor");
-  // The rest of an eval-mode PN-conv (BatchNorms folded in) after that product, in one pass:
-  // out[i] = relu(max_j relu(g[idx[i, j]] + offset[i, j] @ w_offset.T) @ weight.T + bias), (m, C_out);
-  // k >= 1, a -1 slot contributes a zero first-layer row, as gather_offset_linear gives it.
-  m.def("pnconv_pool(Tensor g, Tensor idx, Tensor offset, Tensor w_offset, Tensor weight, Tensor bias) -> Tensor");
 
   // ---- the replay step of the full-cloud patch cover (csrc/{cpu,cuda}/cover*) ----
   // Picks candidate slots in the reference cover's order: the smallest (potential, row) each step,

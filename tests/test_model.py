@@ -147,10 +147,13 @@ def _plain_pnconv(conv, x, nb):
 
 
 @pytest.mark.parametrize("c_in", [0, 5])
-@pytest.mark.parametrize("mode", ["train", "eval"])
-def test_hoisted_pnconv_equals_the_plain_layer(c_in, mode):
-    """Training mode, and eval mode with folded BatchNorms (`pnconv_pool`; its CPU chunks of centres
-    are tested in test_ops_pnconv.py)."""
+@pytest.mark.parametrize("mode,chunk_values", [("train", None), ("eval", 1 << 20), ("eval", 7 * 6 * 11)])
+def test_hoisted_pnconv_equals_the_plain_layer(c_in, mode, chunk_values, monkeypatch):
+    """Training mode, and eval mode with folded BatchNorms, in one CPU chunk or in chunks of 11
+    centres (60 = 5 x 11 + 5: a ragged last chunk)."""
+    from msecnet.model import layers
+    if chunk_values:
+        monkeypatch.setattr(layers, "_CPU_CHUNK_VALUES", chunk_values)
     torch.manual_seed(2)
     xyz = _patches(2, 30, seed=2, dtype=torch.float64)
     nb = neighbourhood(xyz, xyz, knn_rows(xyz, xyz, 7)[0])

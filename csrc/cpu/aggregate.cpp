@@ -1,5 +1,5 @@
 // CPU kernels of the fused neighbour aggregations (edge_relu_mean, gather_max,
-// gather_offset_linear, pnconv_pool) and their deterministic backward passes. Threads split output rows
+// gather_offset_linear) and their deterministic backward passes. Threads split output rows
 // (at::parallel_for); the inner loops run along contiguous channels so the compiler vectorises them.
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
@@ -17,9 +17,6 @@ constexpr int64_t kRowGrain = 8;
 // Slots per partial sum of grad_weight: fixed (not per thread) so the result does not depend on
 // the number of threads.
 constexpr int64_t kSlotChunk = 512;
-// pnconv_pool makes and reduces about this many (centre, neighbour, channel) values at once: a whole
-// batch's rows are ~1 GB at the MSEC stream's width, a chunk's stay in cache (several times faster).
-constexpr int64_t kPoolChunkValues = 1 << 20;
 
 // relu that keeps NaN visible (torch.relu(nan) = nan).
 template <typename T>
@@ -292,20 +289,6 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> gather_offset_linear_backward_cpu
   return {grad_g, grad_offset, grad_weight.t().contiguous()};
 }
 
-at::Tensor pnconv_pool_cpu(const at::Tensor& g, const at::Tensor& idx, const at::Tensor& offset,
-                           const at::Tensor& w_offset, const at::Tensor& weight, const at::Tensor& bias) {
-  check_pnconv_pool(g, idx, offset, w_offset, weight, bias);
-  const int64_t m = idx.size(0), k = idx.size(1), widest = std::max(g.size(1), weight.size(0));
-  at::Tensor out = at::empty({m, weight.size(0)}, g.options());
-  const int64_t step = std::max<int64_t>(1, kPoolChunkValues / std::max<int64_t>(1, k * widest));
-  for (int64_t i = 0; i < m; i += step) {
-    const int64_t len = std::min(step, m - i);
-    at::Tensor part = out.narrow(0, i, len);
-    pnconv_pool_steps(g, idx.narrow(0, i, len), offset.narrow(0, i, len), w_offset, weight, bias, part);
-  }
-  return out;
-}
-
 }  // namespace
 
 TORCH_LIBRARY_IMPL(msecnet, CPU, m) {
@@ -315,7 +298,6 @@ TORCH_LIBRARY_IMPL(msecnet, CPU, m) {
   m.impl("gather_max_backward", &gather_max_backward_cpu);
   m.impl("gather_offset_linear", &gather_offset_linear_cpu);
   m.impl("gather_offset_linear_backward", &gather_offset_linear_backward_cpu);
-  m.impl("pnconv_pool", &pnconv_pool_cpu);
 }
 
 }  // namespace msecnet

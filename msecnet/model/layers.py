@@ -17,6 +17,8 @@ from msecnet import ops
 
 # Neighbourhoods whose points all coincide have a zero radius: their offsets are defined as zero.
 _RADIUS_EPS = 1e-12
+# Eval-mode PN-conv on the CPU works on about this many (centre, neighbour, channel) values at once.
+_CPU_CHUNK_VALUES = 1 << 20
 
 
 class Neighbourhood(NamedTuple):
@@ -225,35 +227,43 @@ class PNConv(nn.Module):
 
     def forward(self, x, nb):
         """x: (n, c_in) rows that nb.idx points into, or None for the offsets-only first layer."""
-        if not self.training:
-            return self._forward_eval(x, nb)
-        w_offset, w_feature, bias = self.first.weight[:, :3], self.first.weight[:, 3:], self.first.bias
-        m, k = nb.idx.shape
-        c = bias.shape[0]
-        if x is None:
-            h = F.linear(nb.offset.reshape(m * k, 3), w_offset, bias)
-        else:
-            g = F.linear(x, w_feature, bias)  # the hoisted product, once per point
-            h = ops.gather_offset_linear(g, nb.idx, nb.offset.to(g.dtype), w_offset.to(g.dtype))
-        h = self.bn2(self.second(F.relu(self.bn1(h.reshape(m * k, c)), inplace=True)))
-        # max_j relu(h_j) = relu(max_j h_j): the last ReLU runs on k times fewer values.
-        return F.relu(max_over(h.view(m, k, c), 1))
-
-    def _forward_eval(self, x, nb):
-        """Both layers folded with their BatchNorms, in the dtype the products run in, then the fused
-        `pnconv_pool`. The offsets-only layer is the same op with one row g, the first layer's bias,
-        which every neighbour reads."""
-        like = nb.offset if x is None else x
-        w_offset, w_feature, bias, weight, bias2 = eval_weights(self, compute_dtype(like), self._folded)
-        if x is None:
-            g, idx = bias.view(1, -1), torch.zeros_like(nb.idx)
-        else:
-            g, idx = F.linear(x, w_feature, bias), nb.idx
-        return ops.pnconv_pool(g, idx, nb.offset.to(g.dtype), w_offset.to(g.dtype), weight, bias2)
+        if self.training:
+            w_offset, w_feature, bias = self.first.weight[:, :3], self.first.weight[:, 3:], self.first.bias
+            second = None
+        else:  # both layers folded with their BatchNorms, in the dtype the products run in
+            like = nb.offset if x is None else x
+            w_offset, w_feature, bias, *second = eval_weights(self, compute_dtype(like), self._folded)
+        g = None if x is None else F.linear(x, w_feature, bias)  # the hoisted product, once per point
+        step = max(1, _CPU_CHUNK_VALUES // max(1, nb.idx.shape[1] * bias.shape[0]))
+        if self.training or nb.idx.device.type != "cpu" or nb.idx.shape[0] <= step:
+            return self._pool(g, nb, w_offset, bias, second)
+        # On the CPU the (m, k, c) rows of a whole batch are ~1 GB at the MSEC stream's width: made
+        # and reduced a few hundred centres at a time they stay in cache (several times faster).
+        return torch.cat([self._pool(g, Neighbourhood(nb.idx[i:i + step], nb.offset[i:i + step]), w_offset, bias, second)
+                          for i in range(0, nb.idx.shape[0], step)])
 
     def _folded(self):
         weight, bias = fold_batchnorm(self.first.weight, self.first.bias, self.bn1)
         return (weight[:, :3], weight[:, 3:], bias, *fold_batchnorm(self.second.weight, self.second.bias, self.bn2))
+
+    def _pool(self, g, nb, w_offset, bias, second):
+        """max_j of the two layers, given g = W_f x + b per point (None for the offsets-only layer)
+        and `second` = the folded eval-mode second layer (None in training). In eval mode the first
+        layer's ReLU is applied where its rows are made (its BatchNorm is folded in)."""
+        m, k = nb.idx.shape
+        if g is None:
+            rows = nb.offset.reshape(m * k, 3)
+            h = F.linear(rows, w_offset, bias) if second is None else linear_relu(rows, w_offset, bias)
+        else:
+            h = ops.gather_offset_linear(g, nb.idx, nb.offset.to(g.dtype), w_offset.to(g.dtype), relu=second is not None)
+        c = bias.shape[0]
+        h = h.reshape(m * k, c)
+        if second is None:
+            h = self.bn2(self.second(F.relu(self.bn1(h), inplace=True)))
+        else:
+            h = F.linear(h.to(second[0].dtype), *second)
+        # max_j relu(h_j) = relu(max_j h_j): the last ReLU runs on k times fewer values.
+        return F.relu(max_over(h.view(m, k, c), 1))
 
 
 class ResidualBlock(nn.Module):

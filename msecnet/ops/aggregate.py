@@ -6,9 +6,6 @@
   linear map hoisted to one per-point product: W [o_ij; x_j] = W_o o_ij + (W_f x)_j = offset @ W_o.T +
   g[idx], through relu when asked (the eval-mode layer, BatchNorm folded in). Invalid slots (idx -1)
   give zero rows.
-- `pnconv_pool(g, idx, offset, w_offset, weight, bias)`: the rest of an eval-mode PN-conv after
-  that product, relu(max_j relu(g[idx] + offset @ w_offset.T) @ weight.T + bias), in one pass on
-  CUDA (neither layer's (m, k, C) rows are written), in cache-sized chunks of centres on the CPU.
 idx rows are neighbourhoods (int64 rows of the input, -1 = none). Backward passes are
 deterministic (no floating-point atomics).
 """
@@ -44,11 +41,6 @@ def gather_offset_linear_reference(g, idx, offset, weight, relu=False):
     nb, valid = _gather(g, idx)
     out = (nb + offset @ weight.t()) * valid
     return torch.relu(out) if relu else out
-
-
-def pnconv_pool_reference(g, idx, offset, w_offset, weight, bias):
-    h = gather_offset_linear_reference(g, idx, offset, w_offset, relu=True)
-    return torch.relu((h @ weight.t() + bias).amax(1))
 
 
 def _check_rows(name, x, idx, rows_match=False):
@@ -95,32 +87,6 @@ def gather_offset_linear(g, idx, offset, weight, relu=False):
                                       bool(relu))
 
 
-def pnconv_pool(g, idx, offset, w_offset, weight, bias):
-    """relu(max_j relu(g[idx_ij] + offset_ij @ w_offset.T) @ weight.T + bias): g (n, C_in), idx
-    (m, k) with k >= 1, offset (m, k, 3), w_offset (C_in, 3), weight (C_out, C_in), bias (C_out,), one
-    dtype. Returns (m, C_out). The op has no backward of its own: with autograd it runs as the steps
-    (`gather_offset_linear`, a product, torch.max), whose gradients the layers' training takes."""
-    _check_rows("g", g, idx)
-    if idx.shape[1] < 1:
-        raise ValueError(f"pnconv_pool takes the max over neighbours, so idx needs k >= 1 columns, got {tuple(idx.shape)}")
-    c_in = g.shape[1]
-    if offset.shape != (*idx.shape, 3) or w_offset.shape != (c_in, 3):
-        raise ValueError(f"offset must be (m, k, 3) and w_offset (C_in, 3); got {tuple(offset.shape)}, "
-                         f"{tuple(w_offset.shape)}")
-    if weight.dim() != 2 or weight.shape[1] != c_in or bias.shape != weight.shape[:1]:
-        raise ValueError(f"weight must be (C_out, C_in = {c_in}) and bias (C_out,); got {tuple(weight.shape)}, "
-                         f"{tuple(bias.shape)}")
-    tensors = (g, offset, w_offset, weight, bias)
-    if len({t.dtype for t in tensors}) != 1:
-        raise TypeError(f"g, offset, w_offset, weight and bias must share a dtype; got {[t.dtype for t in tensors]}")
-    if not _backend.native():
-        return pnconv_pool_reference(g, idx, offset, w_offset, weight, bias)
-    if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
-        h = gather_offset_linear(g, idx, offset, w_offset, relu=True)
-        return torch.relu((h @ weight.t() + bias).max(1).values)
-    return ops().pnconv_pool(*(t.contiguous() for t in (g, idx, offset, w_offset, weight, bias)))
-
-
 # ---- fake kernels (shapes only), for torch.compile ----
 @register_fake("edge_relu_mean")
 def _edge_relu_mean_fake(u, idx, count_larger=False):
@@ -146,11 +112,6 @@ def _gather_max_backward_fake(grad_out, argmax, idx, num_rows):
 @register_fake("gather_offset_linear")
 def _gather_offset_linear_fake(g, idx, offset, weight, relu=False):
     return g.new_empty((idx.shape[0], idx.shape[1], g.shape[1]))
-
-
-@register_fake("pnconv_pool")
-def _pnconv_pool_fake(g, idx, offset, w_offset, weight, bias):
-    return g.new_empty((idx.shape[0], weight.shape[0]))
 
 
 @register_fake("gather_offset_linear_backward")
