@@ -192,12 +192,13 @@ __global__ void __launch_bounds__(THREADS)
 }
 
 // A segment too large for one block's registers gets a cluster of CLUSTER blocks (Hopper, fp32
-// distances), each holding a contiguous 1/CLUSTER of it. A round has one barrier: every warp
-// publishes its candidate (coordinates, distance, row) in its block's shared memory, one cluster
-// barrier, then every warp reads all CLUSTER x WARPS candidates through distributed shared memory
-// and reduces them itself. Candidates are double-buffered by round parity: a warp cannot write
-// round r + 2's candidate before every block has passed round r + 1's barrier, after its reads of
-// round r.
+// distances), each holding a contiguous 1/CLUSTER of it. A round: every warp publishes its farthest
+// row in shared memory, one block barrier, warp 0 reduces them to the block's candidate
+// (coordinates, distance, row), one cluster barrier, then every warp reads the CLUSTER candidates
+// through distributed shared memory, one per lane, and reduces them itself. (Every warp reading all
+// CLUSTER x WARPS warp candidates instead moved 8x the remote bytes.) Both stages are
+// double-buffered by round parity: nothing of round r + 2 is written before every block has passed
+// round r + 1's cluster barrier, after its reads of round r.
 template <typename scalar_t, int THREADS, int PPT>
 __global__ void __launch_bounds__(THREADS)
     fps_cluster_kernel(const scalar_t* __restrict__ points, int64_t num_points, const int32_t* __restrict__ offsets,
@@ -207,8 +208,10 @@ __global__ void __launch_bounds__(THREADS)
   namespace cg = cooperative_groups;
   constexpr int WARPS = THREADS / 32;
   const SharedCoords<float, THREADS * PPT> resident;
-  __shared__ float4 cand[2][WARPS];  // (x, y, z, distance) of each warp's farthest row
-  __shared__ int cand_i[2][WARPS];
+  __shared__ float warp_d[2][WARPS];  // each warp's farthest row
+  __shared__ int warp_i[2][WARPS];
+  __shared__ float4 cand[2];  // (x, y, z, distance) of the block's farthest row
+  __shared__ int cand_i[2];
 
   const cg::cluster_group cluster = cg::this_cluster();
   const int rank = static_cast<int>(cluster.block_rank()), blocks = static_cast<int>(cluster.num_blocks());
@@ -224,8 +227,6 @@ __global__ void __launch_bounds__(THREADS)
   pts.load(resident.x, resident.y, resident.z);
   __syncthreads();  // a lane may read a row another thread of its warp loaded into shared memory
 
-  const int total = blocks * WARPS;  // candidates per round, at most 32 lanes x kPerLane
-  constexpr int kPerLane = 16 * WARPS / 32 > 0 ? 16 * WARPS / 32 : 1;
   int cur = start;
   float cx = static_cast<float>(p[3 * cur]), cy = static_cast<float>(p[3 * cur + 1]), cz = static_cast<float>(p[3 * cur + 2]);
   for (int r = 0;; ++r) {
@@ -236,24 +237,26 @@ __global__ void __launch_bounds__(THREADS)
     int bi;
     pts.fold(cx, cy, cz, bd, bi);
     warp_argmax(bd, bi);
-    if (lane == 0) {
-      float bx = 0, by = 0, bz = 0;
-      if (bi != INT_MAX) pts.coords(bi, resident.x, resident.y, resident.z, bx, by, bz);
-      cand[buf][warp] = make_float4(bx, by, bz, bd);
-      cand_i[buf][warp] = bi;
+    if (lane == 0) warp_d[buf][warp] = bd, warp_i[buf][warp] = bi;
+    __syncthreads();
+    if (warp == 0) {
+      float wd = lane < WARPS ? warp_d[buf][lane] : -1.f;
+      int wi = lane < WARPS ? warp_i[buf][lane] : INT_MAX;
+      warp_argmax(wd, wi);
+      if (lane == 0) {
+        float bx = 0, by = 0, bz = 0;
+        if (wi != INT_MAX) pts.coords(wi, resident.x, resident.y, resident.z, bx, by, bz);
+        cand[buf] = make_float4(bx, by, bz, wd);
+        cand_i[buf] = wi;
+      }
     }
     cluster.sync();
-    // Lane l reduces candidates l, l + 32, ... (block c / WARPS, warp c % WARPS), then the warp.
+    // Lane l reads block l's candidate (blocks <= 32), then the warp reduces them.
     float4 best = make_float4(0, 0, 0, -1);
     int best_i = INT_MAX;
-#pragma unroll
-    for (int j = 0; j < kPerLane; ++j) {
-      const int c = lane + 32 * j;
-      if (c < total) {
-        const float4 v = cluster.map_shared_rank(&cand[buf][0], c / WARPS)[c % WARPS];
-        const int vi = cluster.map_shared_rank(&cand_i[buf][0], c / WARPS)[c % WARPS];
-        if (v.w > best.w || (v.w == best.w && vi < best_i)) best = v, best_i = vi;
-      }
+    if (lane < blocks) {
+      best = *cluster.map_shared_rank(&cand[buf], lane);
+      best_i = *cluster.map_shared_rank(&cand_i[buf], lane);
     }
     float wd = best.w;
     int wi = best_i;
