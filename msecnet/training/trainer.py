@@ -161,7 +161,6 @@ class Trainer:
         if resume and not ckpt.checkpoint_exists(last):
             raise FileNotFoundError(f"nothing to resume: {last} holds no checkpoint")
         # a run stopped before its first last checkpoint (saved on the clock) leaves a log and maybe a
-        # best checkpoint: a fresh start would append to the one and overwrite the other
         # best checkpoint: a fresh start would append to the one and overwrite the other. A log of failed
         # starts only (an error before the first step, say a bad option) holds nothing to lose.
         if not resume and (ckpt.checkpoint_exists(os.path.join(self.ckpt_dir, "best"))
