@@ -499,6 +499,11 @@ def write_ply(path, points, normals=None, binary=True, overwrite=False):
     points = coordinate_dtype(points)
     normals = None if normals is None else np.asarray(normals, dtype=np.float32)
     _check_cloud(path, points, normals)  # what read_point_cloud would refuse is not written
+    _write_checked_ply(path, points, normals, binary, overwrite)
+
+
+def _write_checked_ply(path, points, normals, binary, overwrite):
+    """`write_ply` for points and normals that `coordinate_dtype` and `_check_cloud` have passed."""
     props = [(c, points.dtype) for c in "xyz"]
     if normals is not None:
         props += [(c, np.dtype(np.float32)) for c in ("nx", "ny", "nz")]
@@ -767,7 +772,7 @@ def write_point_cloud(path, points, normals=None, overwrite=False):
     if old_normals:
         os.remove(sibling)
     if ext == ".ply":
-        write_ply(path, points, normals, overwrite=overwrite)
+        _write_checked_ply(path, points, normals, binary=True, overwrite=overwrite)
     elif ext == ".xyz":
         if normals is not None:
             write_text_array(output_paths(path)[1], normals, fmt="%.9g", overwrite=overwrite)
