@@ -133,6 +133,13 @@ inline void check_gather_max_backward(const at::Tensor& grad_out, const at::Tens
   check_index_range(argmax, num_rows, "argmax");
 }
 
+inline void check_neighbour_max(const at::Tensor& x) {
+  MSECNET_CHECK(x.dim() == 3, "x must have shape (m, k, C), got ", x.sizes());
+  MSECNET_CHECK(x.size(1) >= 1, "neighbour_max takes the max over k >= 1 slots per row, got k = 0");
+  MSECNET_CHECK(x.is_contiguous(), "x must be contiguous");
+  check_feature_dtype(x, "x");
+}
+
 // offset and weight of gather_offset_linear(_backward), checked against `like` (g, or grad_out).
 inline void check_offset_linear(const at::Tensor& idx, const at::Tensor& offset, const at::Tensor& weight,
                                 int64_t channels, const at::Tensor& like, const char* like_name) {

@@ -44,6 +44,10 @@ TORCH_LIBRARY(msecnet, m) {
   // (g = W_f x computed once per point; weight = W_o, (C, 3)), through relu when `relu` (the
   // eval-mode layer, whose BatchNorm is folded in: one pass over the (m, k, C) rows less). Returns (m, k, C).
   m.def("gather_offset_linear(Tensor g, Tensor idx, Tensor offset, Tensor weight, bool relu=False) -> Tensor");
+  // The pooling of a PN-conv over rows it built densely: out[i] = max over j of x[i, j] for x (m, k, C),
+  // k >= 1, NaN propagating, through relu when `relu`. Reads x once with no argmax kept (the backward
+  // finds the first maximal slot again, Python side). Returns (m, C).
+  m.def("neighbour_max(Tensor x, bool relu=False) -> Tensor");
 
   // ---- the replay step of the full-cloud patch cover (csrc/{cpu,cuda}/cover*) ----
   // Picks candidate slots in the reference cover's order: the smallest (potential, row) each step,

@@ -1,6 +1,6 @@
-"""The fused neighbour aggregations (edge_relu_mean, gather_max, gather_offset_linear) against their
-pure-PyTorch references: values, gradients (gradcheck in float64, equality with the references'
-autograd), determinism, CUDA vs CPU, opcheck, torch.compile and the error messages.
+"""The fused neighbour aggregations (edge_relu_mean, gather_max, gather_offset_linear, neighbour_max)
+against their pure-PyTorch references: values, gradients (gradcheck in float64, equality with the
+references' autograd), determinism, CUDA vs CPU, opcheck, torch.compile and the error messages.
 The index helpers here are shared with test_ops_interpolate.py."""
 import pytest
 import torch
@@ -314,3 +314,88 @@ def test_offset_linear_backward_kernel_checks():
         op(grad_out.long(), idx, offset.long(), weight.long(), 6)
     with pytest.raises(RuntimeError, match="float16/bfloat16 run on CUDA"):
         op(grad_out.half(), idx, offset.half(), weight.half(), 6)
+
+
+# ---- neighbour_max: a dense (m, k, C) tensor in, its max over the k slots out ----
+NEIGHBOUR_MAX_SHAPES = [(37, 5, 13), (23, 1, 1), (31, 9, 8), (16, 3, 1024), (40, 16, 6), (3, 700, 3)]
+
+
+@pytest.mark.parametrize("relu", [False, True])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("shape", NEIGHBOUR_MAX_SHAPES)
+def test_neighbour_max_matches_reference(shape, dtype, relu, device, seed):
+    x = torch.randn(*shape, dtype=dtype, device=device)
+    out = mops.neighbour_max(x, relu)
+    assert out.shape == (shape[0], shape[2]) and out.dtype == dtype
+    assert torch.equal(out, mops.neighbour_max_reference(x, relu))  # a max is exact
+    grad_out = torch.randn_like(out)
+    (grad,) = _grads(lambda t: mops.neighbour_max(t, relu), (x,), (0,), grad_out)[1]
+    (want,) = _grads(lambda t: mops.neighbour_max_reference(t, relu), (x,), (0,), grad_out)[1]
+    torch.testing.assert_close(grad, want, rtol=0, atol=0)  # randn has no ties: one slot each
+
+
+def test_neighbour_max_gives_a_tie_to_its_first_slot_and_propagates_nan(device):
+    x = torch.tensor([[[1.0, -2.0, 0.0], [3.0, -2.0, float("nan")], [3.0, -5.0, 1.0]]], device=device)
+    leaf = x.clone().requires_grad_()
+    out = mops.neighbour_max(leaf, relu=True)
+    assert out[0, :2].tolist() == [3.0, 0.0] and out[0, 2].isnan()
+    out.backward(torch.ones_like(out))
+    # 3.0 ties in slots 1 and 2: slot 1 takes it; relu clipped -2.0, so nothing flows; the NaN's slot
+    # takes the NaN's gradient
+    assert leaf.grad[0].tolist() == [[0.0, 0.0, 0.0], [1.0, 0.0, 1.0], [0.0, 0.0, 0.0]]
+    assert mops.neighbour_max(x)[0, 1] == -2.0
+
+
+@pytest.mark.parametrize("relu", [False, True])
+def test_neighbour_max_gradcheck_float64(relu, device, seed):
+    x = (torch.randperm(7 * 4 * 5, dtype=torch.float64, device=device).view(7, 4, 5) - 70) / 7  # no ties
+    assert torch.autograd.gradcheck(lambda t: mops.neighbour_max(t, relu), (x.requires_grad_(),))
+
+
+def test_neighbour_max_empty_and_bad_input(device):
+    for shape in [(0, 4, 5), (6, 3, 0)]:
+        x = torch.randn(*shape, device=device)
+        assert torch.equal(mops.neighbour_max(x), mops.neighbour_max_reference(x))
+    with pytest.raises(ValueError, match="k >= 1 slots"):
+        mops.neighbour_max(torch.randn(4, 0, 3, device=device))
+    with pytest.raises(ValueError, match=r"x must be \(m, k, C\)"):
+        mops.neighbour_max(torch.randn(4, 3, device=device))
+    with pytest.raises(TypeError, match="dtype"):
+        mops.neighbour_max(torch.ones(4, 3, 2, dtype=torch.int64, device=device))
+    with pytest.raises(RuntimeError, match="k >= 1 slots per row, got k = 0"):
+        torch.ops.msecnet.neighbour_max(torch.randn(4, 0, 3, device=device))
+    if device.type == "cpu":
+        with pytest.raises(RuntimeError, match="float16/bfloat16 run on CUDA"):
+            torch.ops.msecnet.neighbour_max(torch.randn(4, 3, 2).half())
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
+def test_neighbour_max_cuda_equals_cpu(dtype, seed):
+    if not (torch.cuda.is_available() and mops.has_cuda_kernels()):
+        pytest.skip("needs CUDA kernels")
+    for shape in [(700, 9, 1024), (1001, 16, 64), (33, 7, 5), (5, 1, 9)]:
+        x = torch.randn(*shape).to(dtype)
+        x[0, 3 % shape[1], 1] = float("nan")
+        for relu in (False, True):
+            want = mops.neighbour_max(x.float(), relu)  # the CPU kernel on the same (rounded) values
+            got = mops.neighbour_max(x.cuda(), relu)
+            assert got.dtype == dtype
+            torch.testing.assert_close(got.float().cpu(), want, rtol=0, atol=0, equal_nan=True)
+        # an odd channel offset: rows not 16-byte aligned take the one-channel path
+        torch.testing.assert_close(mops.neighbour_max(x.cuda()[:, :, 1:]).float().cpu(),
+                                   mops.neighbour_max(x.float()[:, :, 1:]), rtol=0, atol=0, equal_nan=True)
+
+
+def test_neighbour_max_opcheck_and_compile(device, seed):
+    x = torch.randn(10, 4, 7, device=device)
+    for relu in (False, True):
+        torch.library.opcheck(torch.ops.msecnet.neighbour_max.default, (x.clone().requires_grad_(), relu))
+    compiled = torch.compile(lambda t: mops.neighbour_max(t * 2.0, relu=True).sum(), fullgraph=True,
+                             backend="aot_eager")
+    leaf = x.clone().requires_grad_()
+    loss = compiled(leaf)
+    loss.backward()
+    want = x.clone().requires_grad_()
+    (mops.neighbour_max_reference(want * 2.0, relu=True).sum()).backward()
+    torch.testing.assert_close(loss, mops.neighbour_max_reference(x * 2.0, relu=True).sum())
+    torch.testing.assert_close(leaf.grad, want.grad)

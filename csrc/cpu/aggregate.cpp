@@ -1,4 +1,4 @@
-// CPU kernels of the fused neighbour aggregations (edge_relu_mean, gather_max,
+// CPU kernels of the fused neighbour aggregations (edge_relu_mean, gather_max, neighbour_max,
 // gather_offset_linear) and their deterministic backward passes. Threads split output rows
 // (at::parallel_for); the inner loops run along contiguous channels so the compiler vectorises them.
 #include <ATen/Dispatch.h>
@@ -167,6 +167,35 @@ std::tuple<at::Tensor, at::Tensor> gather_max_cpu(const at::Tensor& x, const at:
 // Scatter through argmax without atomics: each thread owns a band of channels and walks the rows
 // in ascending order, so every sum has a fixed order whatever the number of threads. idx is only
 // checked here; the CUDA kernel needs it to invert the gather.
+at::Tensor neighbour_max_cpu(const at::Tensor& x, bool apply_relu) {
+  check_neighbour_max(x);
+  const int64_t m = x.size(0), k = x.size(1), C = x.size(2);
+  at::Tensor out = at::empty({m, C}, x.options());
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "neighbour_max_cpu", [&] {
+    const scalar_t* X = x.const_data_ptr<scalar_t>();
+    scalar_t* O = out.mutable_data_ptr<scalar_t>();
+    at::parallel_for(0, m, kRowGrain, [&](int64_t begin, int64_t end) {
+      for (int64_t i = begin; i < end; ++i) {
+        // A pass per slot over the output row (it stays in L1): this form vectorises, where
+        // maxima kept in a register block, or two slots a pass, left the loop scalar.
+        scalar_t* __restrict o = O + i * C;
+        const scalar_t* row = X + i * k * C;
+        std::copy(row, row + C, o);
+        for (int64_t j = 1; j < k; ++j) {
+          const scalar_t* __restrict xr = row + j * C;
+          for (int64_t c = 0; c < C; ++c) {
+            const scalar_t v = xr[c], cur = o[c];
+            o[c] = (v > cur) | (v != v) ? v : cur;  // a NaN wins and stays
+          }
+        }
+        if (apply_relu)
+          for (int64_t c = 0; c < C; ++c) o[c] = relu(o[c]);
+      }
+    });
+  });
+  return out;
+}
+
 at::Tensor gather_max_backward_cpu(const at::Tensor& grad_out, const at::Tensor& argmax, const at::Tensor& idx,
                                    int64_t num_rows) {
   check_gather_max_backward(grad_out, argmax, idx, num_rows);
@@ -296,6 +325,7 @@ TORCH_LIBRARY_IMPL(msecnet, CPU, m) {
   m.impl("edge_relu_mean_backward", &edge_relu_mean_backward_cpu);
   m.impl("gather_max", &gather_max_cpu);
   m.impl("gather_max_backward", &gather_max_backward_cpu);
+  m.impl("neighbour_max", &neighbour_max_cpu);
   m.impl("gather_offset_linear", &gather_offset_linear_cpu);
   m.impl("gather_offset_linear_backward", &gather_offset_linear_backward_cpu);
 }

@@ -1,4 +1,4 @@
-// CUDA kernels of the fused neighbour aggregations (edge_relu_mean, gather_max,
+// CUDA kernels of the fused neighbour aggregations (edge_relu_mean, gather_max, neighbour_max,
 // gather_offset_linear) and their deterministic backward passes: scatters go through the inverse
 // map (gather_vec.cuh), reductions through fixed per-block partial sums and a second pass.
 #include <torch/library.h>
@@ -183,6 +183,36 @@ __global__ void __launch_bounds__(kThreads) gather_offset_linear_kernel(
     }
     store_pack<T, VEC>(out + s * packs * VEC, pack, o);
     assert_rows_in_range(bad);
+  }
+}
+
+// out[i] = max over the k slots of x[i] (through relu with apply_relu), NaN propagating. The slots'
+// loads do not depend on each other or on the running max, so the unrolled loop keeps several
+// 16-byte loads in flight per thread; no argmax is written (the backward finds it again).
+template <typename T, int VEC>
+__global__ void __launch_bounds__(kThreads) neighbour_max_kernel(const T* __restrict__ x, T* __restrict__ out,
+                                                                  int64_t m, int64_t k, int64_t packs,
+                                                                  bool apply_relu) {
+  using cmp_t = at::opmath_type<T>;  // exact: every value of T is one of cmp_t
+  MSECNET_FOR_ROW_PACKS(i, pack, m, packs) {
+    const T* row = x + i * k * packs * VEC;
+    const Pack<T, VEC> first = load_pack<T, VEC>(row, pack);
+    cmp_t best[VEC];
+#pragma unroll
+    for (int e = 0; e < VEC; ++e) best[e] = static_cast<cmp_t>(first.v[e]);
+#pragma unroll 4
+    for (int64_t j = 1; j < k; ++j) {
+      const Pack<T, VEC> v = load_pack<T, VEC>(row + j * packs * VEC, pack);
+#pragma unroll
+      for (int e = 0; e < VEC; ++e) {
+        const cmp_t a = static_cast<cmp_t>(v.v[e]);
+        best[e] = (a > best[e]) | (a != a) ? a : best[e];  // a NaN wins and stays
+      }
+    }
+    Pack<T, VEC> o;
+#pragma unroll
+    for (int e = 0; e < VEC; ++e) o.v[e] = static_cast<T>(apply_relu ? relu(best[e]) : best[e]);
+    store_pack<T, VEC>(out + i * packs * VEC, pack, o);
   }
 }
 
@@ -384,6 +414,22 @@ at::Tensor gather_offset_linear_cuda(const at::Tensor& g, const at::Tensor& idx,
   return out;
 }
 
+at::Tensor neighbour_max_cuda(const at::Tensor& x, bool apply_relu) {
+  check_neighbour_max(x);
+  const c10::cuda::CUDAGuard guard(x.device());
+  const int64_t m = x.size(0), k = x.size(1), C = x.size(2);
+  at::Tensor out = at::empty({m, C}, x.options());
+  if (m == 0 || C == 0) return out;
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(), "neighbour_max_cuda", [&] {
+    const scalar_t* X = x.const_data_ptr<scalar_t>();
+    scalar_t* O = out.mutable_data_ptr<scalar_t>();
+    launch_rows<scalar_t>(m, C, {X, O}, [&](auto vec, dim3 grid, dim3 block, cudaStream_t stream) {
+      neighbour_max_kernel<scalar_t, decltype(vec)::value><<<grid, block, 0, stream>>>(X, O, m, k, C / vec, apply_relu);
+    });
+  });
+  return out;
+}
+
 std::tuple<at::Tensor, at::Tensor, at::Tensor> gather_offset_linear_backward_cuda(
     const at::Tensor& grad_out, const at::Tensor& idx, const at::Tensor& offset, const at::Tensor& weight,
     int64_t num_rows) {
@@ -432,6 +478,7 @@ TORCH_LIBRARY_IMPL(msecnet, CUDA, m) {
   m.impl("edge_relu_mean_backward", &cuda::edge_relu_mean_backward_cuda);
   m.impl("gather_max", &cuda::gather_max_cuda);
   m.impl("gather_max_backward", &cuda::gather_max_backward_cuda);
+  m.impl("neighbour_max", &cuda::neighbour_max_cuda);
   m.impl("gather_offset_linear", &cuda::gather_offset_linear_cuda);
   m.impl("gather_offset_linear_backward", &cuda::gather_offset_linear_backward_cuda);
 }

@@ -63,15 +63,18 @@ def interpolation(query_xyz, ref_xyz, k=3):
     return Interpolation(rows, ops.inverse_distance_weights(dist2))
 
 
-def max_over(x, dim, keepdim=False):
-    """x.amax(dim), with torch.max's backward when a gradient is needed: that scatters the gradient
-    to one maximum per output, where amax's compares x with the result, counts ties and scales,
-    several passes over x (the (m, k, c) rows of a PN-conv). They differ only at exact ties, which
-    here come from duplicate points (identical rows, so the parameters' gradients agree) or from
-    zeros whose ReLU passes no gradient either way."""
+def max_over_neighbours(x, relu=False):
+    """max over dim 1 of (m, k, C) rows, through relu when asked (max_j relu(h_j) = relu(max_j h_j),
+    k times fewer values). With a gradient to compute, torch.max's backward: that scatters the
+    gradient to one maximum per output, where amax's compares x with the result, counts ties and
+    scales, several passes over x (the (m, k, c) rows of a PN-conv). They differ only at exact ties,
+    which here come from duplicate points (identical rows, so the parameters' gradients agree) or from
+    zeros whose ReLU passes no gradient either way. Without one, `ops.neighbour_max`: one read of x
+    with the relu in the same pass (amax's reduction kernel reads it at ~70 % of the bandwidth)."""
     if torch.is_grad_enabled() and x.requires_grad:
-        return x.max(dim, keepdim=keepdim).values
-    return x.amax(dim, keepdim=keepdim)
+        out = x.max(1).values
+        return F.relu(out) if relu else out
+    return ops.neighbour_max(x, relu)
 
 
 def fold_batchnorm(weight, bias, bn):
@@ -262,8 +265,7 @@ class PNConv(nn.Module):
             h = self.bn2(self.second(F.relu(self.bn1(h), inplace=True)))
         else:
             h = F.linear(h.to(second[0].dtype), *second)
-        # max_j relu(h_j) = relu(max_j h_j): the last ReLU runs on k times fewer values.
-        return F.relu(max_over(h.view(m, k, c), 1))
+        return max_over_neighbours(h.view(m, k, c), relu=True)
 
 
 class ResidualBlock(nn.Module):
@@ -289,7 +291,7 @@ class Downsample(nn.Module):
         self.lbr = LBR(3 + c_in, c_out)
 
     def forward(self, x, nb):
-        pooled = torch.cat([max_over(nb.offset, 1).to(x.dtype), ops.gather_max(x, nb.idx)], dim=1)
+        pooled = torch.cat([max_over_neighbours(nb.offset).to(x.dtype), ops.gather_max(x, nb.idx)], dim=1)
         return self.lbr(pooled)
 
 
@@ -333,7 +335,7 @@ class EdgeConv(nn.Module):
         h = F.linear(x, w_diff)[rows] + centre.unsqueeze(1)
         m, k, c = h.shape
         h = F.leaky_relu(self.bn(h.reshape(m * k, c)), self.negative_slope)
-        return max_over(h.view(m, k, c), 1)
+        return max_over_neighbours(h.view(m, k, c))
 
 
 def feature_knn_rows(x, batch, k):

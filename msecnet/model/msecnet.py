@@ -20,8 +20,8 @@ from msecnet import ops
 from msecnet.ops._checks import is_integer, is_real
 from .layers import (LBR, AdaptiveLaplacian, Downsample, EdgeConditioning, EdgeConv,
                      MultiScaleFusion, PNConv, RawLaplacian, ResidualBlock, Upsample,
-                     drop_eval_weights, feature_knn_rows, global_rows, interpolation, knn_rows, lbr_eval, max_over,
-                     neighbourhood)
+                     drop_eval_weights, feature_knn_rows, global_rows, interpolation, knn_rows, lbr_eval,
+                     max_over_neighbours, neighbourhood)
 
 ENCODER_CHANNELS = (64, 128, 256, 512)  # f^1..f^4 of the PointNet++-style backbone
 DGCNN_CHANNELS = (64, 64, 128, 256)     # the 4 EdgeConv outputs of the DGCNN backbone
@@ -210,7 +210,7 @@ class DGCNNDecoder(nn.Module):
     def forward(self, scales, batch):
         local = torch.cat(scales, dim=1)
         n = local.shape[0] // batch
-        glob = max_over(self.global_lbr(local).view(batch, n, -1), 1, keepdim=True).expand(-1, n, -1)
+        glob = max_over_neighbours(self.global_lbr(local).view(batch, n, -1)).unsqueeze(1).expand(-1, n, -1)
         return self.out(torch.cat([local, glob.reshape(batch * n, -1).to(local.dtype)], dim=1))
 
 

@@ -4,7 +4,8 @@ references."""
 from ._backend import get_backend, set_backend, use_backend
 from ._lib import has_cuda_kernels
 from .aggregate import (edge_relu_mean, edge_relu_mean_reference, gather_max, gather_max_reference,
-                        gather_offset_linear, gather_offset_linear_reference)
+                        gather_offset_linear, gather_offset_linear_reference, neighbour_max,
+                        neighbour_max_reference)
 from .interpolate import (interpolate, interpolate_reference, inverse_distance_weights,
                           three_nn_interpolate, three_nn_interpolate_packed)
 from .neighbors import knn, knn_dense, knn_dense_rows, knn_reference
@@ -17,5 +18,5 @@ __all__ = [
     "interpolate", "interpolate_reference", "inverse_distance_weights",
     "three_nn_interpolate", "three_nn_interpolate_packed",
     "edge_relu_mean", "edge_relu_mean_reference", "gather_max", "gather_max_reference",
-    "gather_offset_linear", "gather_offset_linear_reference",
+    "gather_offset_linear", "gather_offset_linear_reference", "neighbour_max", "neighbour_max_reference",
 ]

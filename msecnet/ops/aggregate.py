@@ -2,6 +2,9 @@
 
 - `edge_relu_mean(u, idx)`: the adaptive Laplacian, mean over valid neighbours of relu(u_j - u_i).
 - `gather_max(x, idx)`: max over neighbours of x_j (downsampling blocks), 0 where none is valid.
+- `neighbour_max(x, relu=False)`: max over the k slots of each row of a dense (m, k, C) tensor (a
+  PN-conv's pooling over the rows it built), NaN propagating; the gradient goes to the first
+  maximal slot.
 - `gather_offset_linear(g, idx, offset, weight, relu=False)`: the first layer of a PN-conv with its
   linear map hoisted to one per-point product: W [o_ij; x_j] = W_o o_ij + (W_f x)_j = offset @ W_o.T +
   g[idx], through relu when asked (the eval-mode layer, BatchNorm folded in). Invalid slots (idx -1)
@@ -12,7 +15,7 @@ deterministic (no floating-point atomics).
 import torch
 
 from . import _backend, _checks
-from ._lib import ops, register_autograd, register_fake
+from ._lib import ops, register_autograd, register_fake, register_python_autograd
 
 
 def _gather(x, idx):
@@ -35,6 +38,11 @@ def gather_max_reference(x, idx):
     # the first maximal slot takes the whole gradient, as in the kernels (amax would split it among ties)
     out = masked.gather(1, masked.argmax(1, keepdim=True)).squeeze(1)
     return torch.where(valid.any(1), out, torch.zeros_like(out))
+
+
+def neighbour_max_reference(x, relu=False):
+    out = x.amax(1)
+    return torch.relu(out) if relu else out
 
 
 def gather_offset_linear_reference(g, idx, offset, weight, relu=False):
@@ -75,6 +83,15 @@ def gather_max(x, idx):
     return ops().gather_max(x.contiguous(), idx.contiguous())[0]
 
 
+def neighbour_max(x, relu=False):
+    if not isinstance(x, torch.Tensor) or x.dim() != 3 or x.shape[1] == 0:
+        raise ValueError(f"x must be (m, k, C) with k >= 1 slots per row, got {getattr(x, 'shape', type(x))}")
+    _checks.check_float("x", x)
+    if not _backend.native():
+        return neighbour_max_reference(x, relu)
+    return ops().neighbour_max(x.contiguous(), bool(relu))
+
+
 def gather_offset_linear(g, idx, offset, weight, relu=False):
     _check_rows("g", g, idx)
     if offset.shape != (*idx.shape, 3) or weight.shape != (g.shape[1], 3):
@@ -107,6 +124,11 @@ def _gather_max_fake(x, idx):
 @register_fake("gather_max_backward")
 def _gather_max_backward_fake(grad_out, argmax, idx, num_rows):
     return grad_out.new_empty((num_rows, grad_out.shape[1]))
+
+
+@register_fake("neighbour_max")
+def _neighbour_max_fake(x, relu=False):
+    return x.new_empty((x.shape[0], x.shape[2]))
 
 
 @register_fake("gather_offset_linear")
@@ -146,6 +168,23 @@ def _max_backward(ctx, grad_out, _grad_argmax):
     return ops().gather_max_backward(grad_out.contiguous(), argmax, idx, ctx.num_rows), None
 
 
+def _neighbour_max_setup(ctx, inputs, output):
+    x, relu = inputs
+    ctx.relu = relu
+    ctx.save_for_backward(x, output)
+
+
+def _neighbour_max_backward(ctx, grad_out):
+    """The whole gradient to the first slot holding the max (a NaN where the max is NaN); none where
+    relu clipped it. Found again from x and the output, so the forward keeps no (m, C) argmax."""
+    x, out = ctx.saved_tensors
+    o = out.unsqueeze(1)
+    hit = (x == o) | (torch.isnan(x) & torch.isnan(o))
+    first = hit & (hit.cumsum(1) == 1)
+    grad = torch.where(out <= 0, 0, grad_out) if ctx.relu else grad_out  # relu's backward, as torch.relu's
+    return torch.where(first, grad.unsqueeze(1), 0).to(x.dtype), None
+
+
 def _gol_setup(ctx, inputs, output):
     g, idx, offset, weight, relu = inputs
     ctx.num_rows, ctx.relu = g.shape[0], relu
@@ -163,4 +202,5 @@ def _gol_backward(ctx, grad_out):
 
 register_autograd("edge_relu_mean", _edge_backward, _edge_setup)
 register_autograd("gather_max", _max_backward, _max_setup)
+register_python_autograd("neighbour_max", _neighbour_max_backward, _neighbour_max_setup)  # in PyTorch ops
 register_autograd("gather_offset_linear", _gol_backward, _gol_setup)
