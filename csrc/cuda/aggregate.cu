@@ -154,49 +154,34 @@ __global__ void __launch_bounds__(kThreads) gather_max_backward_kernel(
 }
 
 // out[s] = g[idx[s]] + offset[s] @ weight.T (through relu with apply_relu), zero rows on empty slots.
-// wt is weight.T (3, C). A thread makes one pack of kGolSlots consecutive slots: their index, offset
-// and feature loads are all issued before the first is used, so each thread keeps several gathers in
-// flight (one slot a thread left the kernel waiting on the idx -> g[idx] latency chain).
-constexpr int kGolSlots = 2;
+// wt is weight.T (3, C).
 template <typename T, int VEC>
 __global__ void __launch_bounds__(kThreads) gather_offset_linear_kernel(
     const T* __restrict__ g, const int64_t* __restrict__ idx, const T* __restrict__ offset, const T* __restrict__ wt,
     T* __restrict__ out, int64_t slots, int64_t n, int64_t packs, bool apply_relu) {
   using acc_t = at::opmath_type<T>;
-  const int64_t groups = (slots + kGolSlots - 1) / kGolSlots;
-  MSECNET_FOR_ROW_PACKS(group, pack, groups, packs) {
-    const Pack<T, VEC> w0 = load_pack<T, VEC>(wt, pack), w1 = load_pack<T, VEC>(wt + packs * VEC, pack),
-                       w2 = load_pack<T, VEC>(wt + 2 * packs * VEC, pack);
-    bool bad = false, valid[kGolSlots];
-    int64_t rows[kGolSlots];
-    acc_t off[kGolSlots][3];
-    Pack<T, VEC> gr[kGolSlots] = {};
+  MSECNET_FOR_ROW_PACKS(s, pack, slots, packs) {
+    const int64_t r = idx[s];
+    bool bad = false;
+    Pack<T, VEC> o;
+    if (!usable_row(r, n, bad)) {
 #pragma unroll
-    for (int q = 0; q < kGolSlots; ++q) {
-      const int64_t s = group * kGolSlots + q;
-      rows[q] = s < slots ? idx[s] : -1;
-#pragma unroll
-      for (int d = 0; d < 3; ++d) off[q][d] = s < slots ? static_cast<acc_t>(offset[s * 3 + d]) : acc_t(0);
-    }
-#pragma unroll
-    for (int q = 0; q < kGolSlots; ++q) {
-      valid[q] = usable_row(rows[q], n, bad);
-      if (valid[q]) gr[q] = load_pack<T, VEC>(g + rows[q] * packs * VEC, pack);
-    }
-#pragma unroll
-    for (int q = 0; q < kGolSlots; ++q) {
-      const int64_t s = group * kGolSlots + q;
-      if (s >= slots) break;
-      Pack<T, VEC> o;
+      for (int e = 0; e < VEC; ++e) o.v[e] = T(0);
+    } else {
+      const acc_t o0 = static_cast<acc_t>(offset[s * 3]), o1 = static_cast<acc_t>(offset[s * 3 + 1]),
+                  o2 = static_cast<acc_t>(offset[s * 3 + 2]);
+      const Pack<T, VEC> gr = load_pack<T, VEC>(g + r * packs * VEC, pack);
+      const Pack<T, VEC> w0 = load_pack<T, VEC>(wt, pack), w1 = load_pack<T, VEC>(wt + packs * VEC, pack),
+                         w2 = load_pack<T, VEC>(wt + 2 * packs * VEC, pack);
 #pragma unroll
       for (int e = 0; e < VEC; ++e) {
-        const acc_t lin = off[q][0] * static_cast<acc_t>(w0.v[e]) + off[q][1] * static_cast<acc_t>(w1.v[e]) +
-                          off[q][2] * static_cast<acc_t>(w2.v[e]);
-        const acc_t value = static_cast<acc_t>(gr[q].v[e]) + lin;
-        o.v[e] = valid[q] ? static_cast<T>(apply_relu ? relu(value) : value) : T(0);
+        const acc_t lin = o0 * static_cast<acc_t>(w0.v[e]) + o1 * static_cast<acc_t>(w1.v[e]) +
+                          o2 * static_cast<acc_t>(w2.v[e]);
+        const acc_t value = static_cast<acc_t>(gr.v[e]) + lin;
+        o.v[e] = static_cast<T>(apply_relu ? relu(value) : value);
       }
-      store_pack<T, VEC>(out + s * packs * VEC, pack, o);
     }
+    store_pack<T, VEC>(out + s * packs * VEC, pack, o);
     assert_rows_in_range(bad);
   }
 }
@@ -421,8 +406,7 @@ at::Tensor gather_offset_linear_cuda(const at::Tensor& g, const at::Tensor& idx,
     const scalar_t* Gf = g.const_data_ptr<scalar_t>();
     const scalar_t* W = wt.const_data_ptr<scalar_t>();
     scalar_t* O = out.mutable_data_ptr<scalar_t>();
-    launch_rows<scalar_t>((slots + kGolSlots - 1) / kGolSlots, C, {Gf, W, O}, [&](auto vec, dim3 grid, dim3 block,
-                                                                              cudaStream_t stream) {
+    launch_rows<scalar_t>(slots, C, {Gf, W, O}, [&](auto vec, dim3 grid, dim3 block, cudaStream_t stream) {
       gather_offset_linear_kernel<scalar_t, decltype(vec)::value><<<grid, block, 0, stream>>>(
           Gf, idx.const_data_ptr<int64_t>(), offset.const_data_ptr<scalar_t>(), W, O, slots, n, C / vec, apply_relu);
     });
