@@ -20,7 +20,7 @@ from ..ops import _backend, _checks
 from ..patches import PATCH_SIZE, Patches, patches_from_neighbourhoods
 from ..utils import TooFewPointsError, close_at_count, parse_device, progress as progress_bar
 from . import graphs
-from .cover import cover_passes
+from .cover import cover_passes, initial_potential_later
 from .merge import MERGES, NormalMerger
 
 PRECISIONS = {"fp32": None, "tf32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
@@ -100,6 +100,7 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
     if any(p.device != device for p in model.parameters()):  # .to() would also drop the kept eval weights
         model = model.to(device)
     stage = _StageTimer(timings, device)
+    drawn = initial_potential_later(tensor.shape[0], seed)  # on a CPU thread, beside the work up to the cover
 
     xyz, inverse, _ = distinct_points(normalised(tensor, device))
     _check_count(tensor.shape[0], xyz.shape[0], patch_size)
@@ -117,7 +118,7 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
             merger = NormalMerger(xyz.shape[0], device, merge)
             queue = _PatchQueue()
             cover = _SideStream(device)
-            passes = cover_passes(xyz, patch_size, seed, *(cover_candidates or ()))
+            passes = cover_passes(xyz, patch_size, seed, *(cover_candidates or ()), drawn=drawn)
             bar = progress_bar(total=expected, desc="msecnet patches", unit="batch", disable=hide)
             while True:
                 with cover:  # the next pass and its patches, beside the batches in flight
@@ -314,11 +315,15 @@ def _unit(normals):
 def _check_points(points, patch_size):
     if points.dim() != 2 or points.shape[1] != 3:
         raise ValueError(f"points must have shape (n, 3), got {tuple(points.shape)}")
-    bad = (~torch.isfinite(points)).any(1).nonzero().reshape(-1)
-    if bad.numel():
-        shown = ", ".join(str(r) for r in bad[:10].tolist()) + (", ..." if bad.numel() > 10 else "")
-        raise ValueError(f"points has NaN or Inf coordinates in {bad.numel()} rows ({shown}); "
-                         "remove or repair those rows first")
+    # A finite sum means finite coordinates (NaN and Inf propagate), in one pass that is much faster
+    # than isfinite on the CPU (0.07 against 0.65 ms for 100 000 points); the rows are looked for only
+    # when it is not (a sum of large finite values that overflows finds none, and passes).
+    if not bool(torch.isfinite(points.sum())):
+        bad = (~torch.isfinite(points)).any(1).nonzero().reshape(-1)
+        if bad.numel():
+            shown = ", ".join(str(r) for r in bad[:10].tolist()) + (", ..." if bad.numel() > 10 else "")
+            raise ValueError(f"points has NaN or Inf coordinates in {bad.numel()} rows ({shown}); "
+                             "remove or repair those rows first")
     _check_count(points.shape[0], points.shape[0], patch_size)
 
 
