@@ -225,7 +225,8 @@ def normalised(points, device, dtype=torch.float32):
     few far points (missing returns stored at the origin of a georeferenced scan) would put the
     midpoint halfway to them and round the scan itself to float32's steps there; distinct values,
     so that adding copies of existing points changes no bits. A power of two changes no rounding."""
-    xyz = (points if isinstance(points, torch.Tensor) else array_tensor(points)).to(device=device, dtype=torch.float64)
+    # moved, then widened: a host-side widening would double the bytes of the copy
+    xyz = (points if isinstance(points, torch.Tensor) else array_tensor(points)).to(device).to(torch.float64)
     centre = _distinct_median(xyz)
     # halves, and the scale before the shift: reaches near the float64 limit (+-1.5e308) do not overflow
     half_reach = torch.maximum(xyz.amax(0) / 2 - centre / 2, centre / 2 - xyz.amin(0) / 2).max()
@@ -303,7 +304,8 @@ def _as_tensor(points):
     if not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
         raise TypeError(f"points must be a numeric (n, 3) array or tensor, got dtype {array.dtype}")
     out_dtype = torch.float64 if array.dtype == np.float64 else torch.float32
-    return (array_tensor(array, np.float64),
+    # float32 stays float32 (`normalised` widens it on the device: half the bytes to copy there)
+    return (array_tensor(array, np.float32 if array.dtype == np.float32 else np.float64),
             lambda n: _unit(n.to(dtype=out_dtype)).cpu().numpy())
 
 
