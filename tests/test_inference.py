@@ -88,7 +88,7 @@ def test_tie_breakers_drawn_ahead_equal_the_draw_of_the_distinct_count(device):
     of a longer draw must be its draw of n (torch's CPU uniform_ is serial; this pins it)."""
     from msecnet.inference.cover import initial_potential, initial_potential_later
     for seed in (0, 12345, 2 ** 32 - 1):
-        drawn = initial_potential_later(100_003, seed)
+        drawn = initial_potential_later(100_003, seed, pin=device.type == "cuda")
         for n in (1, 15, 16, 17, 999, 65_537, 100_003):
             assert torch.equal(drawn(n), initial_potential(n, seed, "cpu")), (seed, n)
         points = torch.rand(900, 3, generator=torch.Generator().manual_seed(seed)).to(device)
@@ -248,6 +248,21 @@ def test_torch_in_torch_out_same_seed_same_normals(numpy_normals, model, cloud):
     assert (torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32) == saved
     assert set(timings) == {"cover", "patches", "forward", "merge"}
     assert model.training is False
+
+
+def test_a_model_in_training_mode_runs_in_eval_mode_and_gets_its_mode_back(numpy_normals, model, cloud):
+    """estimate_normals leaves a model that is wholly in eval mode alone (setting modes walks every
+    module); one in training mode, or with one submodule in it, runs in eval mode all the same."""
+    twin = copy.deepcopy(model)
+    twin.train()
+    np.testing.assert_array_equal(estimate_normals(cloud, model=twin, device="cpu", patch_size=PATCH, seed=0),
+                                  numpy_normals)
+    assert twin.training and all(m.training for m in twin.modules())
+    twin.eval()
+    twin.head[1].train()  # a BatchNorm left in training mode would normalise by the batch
+    np.testing.assert_array_equal(estimate_normals(cloud, model=twin, device="cpu", patch_size=PATCH, seed=0),
+                                  numpy_normals)
+    assert not any(m.training for m in twin.modules())
 
 
 def test_pipelined_stages_equal_their_plain_composition(model, cloud):

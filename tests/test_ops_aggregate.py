@@ -348,7 +348,8 @@ def test_neighbour_max_gives_a_tie_to_its_first_slot_and_propagates_nan(device):
 
 @pytest.mark.parametrize("relu", [False, True])
 def test_neighbour_max_gradcheck_float64(relu, device, seed):
-    x = (torch.randperm(7 * 4 * 5, dtype=torch.float64, device=device).view(7, 4, 5) - 70) / 7  # no ties
+    # no ties, and no max at relu's kink 0 (where the numerical derivative is 1/2)
+    x = (torch.randperm(7 * 4 * 5, dtype=torch.float64, device=device).view(7, 4, 5) - 69.5) / 7
     assert torch.autograd.gradcheck(lambda t: mops.neighbour_max(t, relu), (x.requires_grad_(),))
 
 

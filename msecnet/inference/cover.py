@@ -45,10 +45,10 @@ def initial_potential(num_points, seed, device):
     return _draw(num_points, seed).to(device)
 
 
-def initial_potential_later(max_points, seed):
+def initial_potential_later(max_points, seed, pin=False):
     """`initial_potential` drawn on a background thread: returns `potential(num_points)`, the CPU
-    tensor initial_potential(num_points, seed) for any num_points <= max_points, waiting for the draw
-    if needed. Full-cloud inference starts it before the device work that precedes the cover, which
+    tensor initial_potential(num_points, seed) for any num_points <= max_points (in pinned memory with
+    `pin`, for an asynchronous copy to the GPU), waiting for the draw if needed. Full-cloud inference starts it before the device work that precedes the cover, which
     it then overlaps (the CPU draw takes ~1 ms for 100 000 points, while the GPU would wait). The CPU
     generator's stream does not depend on the draw's length: the first n of a longer draw are the
     draw of n (tested), so the count of distinct points need not be known yet."""
@@ -56,7 +56,7 @@ def initial_potential_later(max_points, seed):
     global _drawer
     if _drawer is None:
         _drawer = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="msecnet-cover-draw")
-    future = _drawer.submit(_draw, max_points, seed)
+    future = _drawer.submit(lambda: _draw(max_points, seed).pin_memory() if pin else _draw(max_points, seed))
 
     def potential(num_points):
         if num_points > max_points:
@@ -133,7 +133,7 @@ def cover_passes(points, patch_size=PATCH_SIZE, seed=0, first_candidates=512, ma
     _checks.check_integer("max_candidates", max_candidates)
     n, inner = points.shape[0], inner_size(patch_size)
     device = points.device
-    potential = initial_potential(n, seed, device) if drawn is None else drawn(n).to(device)
+    potential = initial_potential(n, seed, device) if drawn is None else drawn(n).to(device, non_blocking=True)
     covered = torch.zeros(n, dtype=torch.bool, device=device)
     slot = torch.full((n,), -1, dtype=torch.int64, device=device)  # a row's place among the candidates
     candidates = first_candidates

@@ -100,13 +100,18 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
     if any(p.device != device for p in model.parameters()):  # .to() would also drop the kept eval weights
         model = model.to(device)
     stage = _StageTimer(timings, device)
-    drawn = initial_potential_later(tensor.shape[0], seed)  # on a CPU thread, beside the work up to the cover
+    # on a CPU thread, beside the work up to the cover; pinned, so the cover's copy does not wait for it
+    drawn = initial_potential_later(tensor.shape[0], seed, pin=device.type == "cuda")
 
     xyz, inverse, _ = distinct_points(normalised(tensor, device))
     _check_count(tensor.shape[0], xyz.shape[0], patch_size)
 
+    # eval mode for the call and the caller's mode after; setting a mode walks every module (~0.5 ms of
+    # host time while the GPU waits, at the start and at the end), so a model in eval mode is left alone
     was_training = model.training
-    model.eval()
+    switch = any(module.training for module in model.modules())
+    if switch:
+        model.eval()
     try:
         with torch.inference_mode(), _tf32(False):  # patches, rotations and merge in strict fp32
             expected = -(-int(_PATCHES_PER_POINT * xyz.shape[0] / patch_size) // batch_size)  # batches
@@ -139,7 +144,8 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
             close_at_count(bar)  # `expected` is an estimate of the cover's patches
             normals = merger.result()[inverse]  # duplicates take their first copy's normal
     finally:
-        model.train(was_training)
+        if switch:
+            model.train(was_training)
     if oriented:
         from ..surface.orient import orient_normals
         normals = orient_normals(tensor, normals, viewpoint=viewpoint)
@@ -400,7 +406,15 @@ class _BatchForward:
         self.usable = cuda_graphs is not False and device.type == "cuda" and _backend.native()
         self.record = self.usable and (cuda_graphs or num_batches >= 3)
         self.graphs = {}  # graph size -> the recorded graph, for this call
-        self.identity = graphs.identity(model) if self.usable else None  # once per call: ~0.4 ms on a 2-core CPU
+        self._identity = None
+
+    @property
+    def identity(self):
+        """`graphs.identity(model)`, once per call at the first batch (~0.5 ms of host time, which there
+        overlaps the patches' kernels rather than delaying the cover's first pass)."""
+        if self._identity is None:
+            self._identity = graphs.identity(self.model)
+        return self._identity
 
     def graph_size(self, n):
         """Full batches replay the batch-size graph. A shorter last batch replays the smallest one
