@@ -86,8 +86,11 @@ def test_tie_breakers_drawn_ahead_equal_the_draw_of_the_distinct_count(device):
     """estimate_normals draws the cover's tie-breakers for every input row on a background thread
     before it knows how many rows are distinct, and takes the first n: the CPU generator's first n
     of a longer draw must be its draw of n (torch's CPU uniform_ is serial; this pins it)."""
-    from msecnet.inference.cover import initial_potential, initial_potential_later
+    from msecnet.inference.cover import POTENTIAL_ONE, TIE_BREAK_RANGE, initial_potential, initial_potential_later
     for seed in (0, 12345, 2 ** 32 - 1):
+        u = torch.rand(100_003, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+        fixed_point = (u * (TIE_BREAK_RANGE * POTENTIAL_ONE)).round().long()  # the definition, in torch
+        assert torch.equal(initial_potential(100_003, seed, "cpu"), fixed_point)
         drawn = initial_potential_later(100_003, seed, pin=device.type == "cuda")
         for n in (1, 15, 16, 17, 999, 65_537, 100_003):
             assert torch.equal(drawn(n), initial_potential(n, seed, "cpu")), (seed, n)

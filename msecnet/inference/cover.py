@@ -23,6 +23,7 @@ complete); 3 passes for 100 000 points with the default candidate counts.
 """
 import concurrent.futures
 
+import numpy as np
 import torch
 
 from ..ops import _backend, _checks
@@ -56,7 +57,7 @@ def initial_potential_later(max_points, seed, pin=False):
     global _drawer
     if _drawer is None:
         _drawer = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="msecnet-cover-draw")
-    future = _drawer.submit(lambda: _draw(max_points, seed).pin_memory() if pin else _draw(max_points, seed))
+    future = _drawer.submit(_draw, max_points, seed, pin)
 
     def potential(num_points):
         if num_points > max_points:
@@ -75,10 +76,18 @@ def _check_seed(seed):
                          f"got {seed!r}")
 
 
-def _draw(num_points, seed):
+def _draw(num_points, seed, pin=False):
+    """round(U(0, 1) * range) in fixed point: torch's CPU generator (its uniform_ is serial), then the
+    arithmetic in numpy. Elementwise torch ops on 100 000 values run on an OpenMP team, and on a
+    worker thread that starts a second team beside the main thread's, whose spinning threads slowed
+    the host work of every later stage (RESULTS.md, 2026-12-21 eleventh session). np.rint rounds half
+    to even, as torch.round does."""
     gen = torch.Generator().manual_seed(int(seed))
-    u = torch.rand(num_points, generator=gen, dtype=torch.float64)
-    return (u * (TIE_BREAK_RANGE * POTENTIAL_ONE)).round().long()
+    u = torch.rand(num_points, generator=gen, dtype=torch.float64).numpy()
+    np.rint(u * (TIE_BREAK_RANGE * POTENTIAL_ONE), out=u)
+    out = torch.empty(num_points, dtype=torch.int64, pin_memory=pin)
+    out.numpy()[:] = u
+    return out
 
 
 def potential_increments(dist2, inner):
