@@ -49,10 +49,11 @@ def initial_potential(num_points, seed, device):
 def initial_potential_later(max_points, seed, pin=False):
     """`initial_potential` drawn on a background thread: returns `potential(num_points)`, the CPU
     tensor initial_potential(num_points, seed) for any num_points <= max_points (in pinned memory with
-    `pin`, for an asynchronous copy to the GPU), waiting for the draw if needed. Full-cloud inference starts it before the device work that precedes the cover, which
-    it then overlaps (the CPU draw takes ~1 ms for 100 000 points, while the GPU would wait). The CPU
-    generator's stream does not depend on the draw's length: the first n of a longer draw are the
-    draw of n (tested), so the count of distinct points need not be known yet."""
+    `pin`, for an asynchronous copy to the GPU), waiting for the draw if needed. Full-cloud inference
+    starts it before the device work that precedes the cover, which it then overlaps (the CPU draw
+    takes ~1 ms for 100 000 points, while the GPU would wait). The CPU generator's stream does not
+    depend on the draw's length: the first n of a longer draw are the draw of n (tested), so the
+    count of distinct points need not be known yet."""
     _check_seed(seed)
     global _drawer
     if _drawer is None:

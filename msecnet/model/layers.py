@@ -70,11 +70,19 @@ def max_over_neighbours(x, relu=False):
     scales, several passes over x (the (m, k, c) rows of a PN-conv). They differ only at exact ties,
     which here come from duplicate points (identical rows, so the parameters' gradients agree) or from
     zeros whose ReLU passes no gradient either way. Without one, `ops.neighbour_max`: one read of x
-    with the relu in the same pass (on an H200, 0.53 against amax's 0.96 ms for 89 600 x 9 x 1024 bf16)."""
+    with the relu in the same pass (on an H200, 0.53 against amax's 0.96 ms for 89 600 x 9 x 1024 bf16).
+    Its thread per output walks all k slots, so a max over many (a DGCNN patch's 700 points) stays amax,
+    which splits the walk."""
     if torch.is_grad_enabled() and x.requires_grad:
         out = x.max(1).values
-        return F.relu(out) if relu else out
-    return ops.neighbour_max(x, relu)
+    elif x.shape[1] > _MAX_NEIGHBOUR_MAX_SLOTS:
+        out = x.amax(1)
+    else:
+        return ops.neighbour_max(x, relu)
+    return F.relu(out) if relu else out
+
+
+_MAX_NEIGHBOUR_MAX_SLOTS = 64  # the model's neighbourhoods have 9 or 16 (20 in the DGCNN ablation)
 
 
 def fold_batchnorm(weight, bias, bn):
