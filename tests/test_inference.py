@@ -16,7 +16,7 @@ import torch
 from msecnet import io, ops
 from msecnet.cli import main as cli_main
 from msecnet.inference import NormalMerger, cover_reference, estimate_normals, patch_cover
-from msecnet.inference.cover import cover_passes, neighbourhoods
+from msecnet.inference.cover import neighbourhoods
 from msecnet.inference.estimate import distinct_points
 from msecnet.model import MSECNet
 from msecnet.pretrained import load_weights, save_weights
@@ -80,27 +80,6 @@ def test_batched_cover_equals_sequential_definition(shape, seed, device):
     for first, cap in ((3, 3), (1, 7), (2048, 4096)):
         assert torch.equal(patch_cover(points, patch_size=patch_size, seed=seed, first_candidates=first,
                                        max_candidates=cap), expected)
-
-
-def test_tie_breakers_drawn_ahead_equal_the_draw_of_the_distinct_count(device):
-    """estimate_normals draws the cover's tie-breakers for every input row on a background thread
-    before it knows how many rows are distinct, and takes the first n: the CPU generator's first n
-    of a longer draw must be its draw of n (torch's CPU uniform_ is serial; this pins it)."""
-    from msecnet.inference.cover import POTENTIAL_ONE, TIE_BREAK_RANGE, initial_potential, initial_potential_later
-    for seed in (0, 12345, 2 ** 32 - 1):
-        u = torch.rand(100_003, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
-        fixed_point = (u * (TIE_BREAK_RANGE * POTENTIAL_ONE)).round().long()  # the definition, in torch
-        assert torch.equal(initial_potential(100_003, seed, "cpu"), fixed_point)
-        drawn = initial_potential_later(100_003, seed, pin=device.type == "cuda")
-        for n in (1, 15, 16, 17, 999, 65_537, 100_003):
-            assert torch.equal(drawn(n), initial_potential(n, seed, "cpu")), (seed, n)
-        points = torch.rand(900, 3, generator=torch.Generator().manual_seed(seed)).to(device)
-        assert torch.equal(torch.cat([c for c, _, _ in cover_passes(points, 64, seed, drawn=drawn)]),
-                           patch_cover(points, 64, seed))
-    with pytest.raises(ValueError, match="1001 potentials asked of a draw of 1000"):
-        initial_potential_later(1000, 0)(1001)
-    with pytest.raises(ValueError, match=r"seed must be an integer in \[0, 2\*\*32\)"):
-        initial_potential_later(1000, -1)  # refused at once, in the caller's thread
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])

@@ -21,9 +21,6 @@ until the next one would not beat b. It stops early where the reference stops, a
 after which every point is covered. One host sync per pass (how many picks, and where the cover is
 complete); 3 passes for 100 000 points with the default candidate counts.
 """
-import concurrent.futures
-
-import numpy as np
 import torch
 
 from ..ops import _backend, _checks
@@ -42,53 +39,13 @@ def inner_size(patch_size):
 
 def initial_potential(num_points, seed, device):
     """The seeded tie-breaker, drawn on the CPU so a seed gives the same potentials on every device."""
-    _check_seed(seed)
-    return _draw(num_points, seed).to(device)
-
-
-def initial_potential_later(max_points, seed, pin=False):
-    """`initial_potential` drawn on a background thread: returns `potential(num_points)`, the CPU
-    tensor initial_potential(num_points, seed) for any num_points <= max_points (in pinned memory with
-    `pin`, for an asynchronous copy to the GPU), waiting for the draw if needed. Full-cloud inference
-    starts it before the device work that precedes the cover, which it then overlaps (the CPU draw
-    takes ~1 ms for 100 000 points, while the GPU would wait). The CPU generator's stream does not
-    depend on the draw's length: the first n of a longer draw are the draw of n (tested), so the
-    count of distinct points need not be known yet."""
-    _check_seed(seed)
-    global _drawer
-    if _drawer is None:
-        _drawer = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="msecnet-cover-draw")
-    future = _drawer.submit(_draw, max_points, seed, pin)
-
-    def potential(num_points):
-        if num_points > max_points:
-            raise ValueError(f"{num_points} potentials asked of a draw of {max_points}")
-        return future.result()[:num_points]
-    return potential
-
-
-_drawer = None  # the background thread of initial_potential_later, started on first use
-
-
-def _check_seed(seed):
     # torch's CPU generator keeps 32 bits of a seed: 2**32 and -1 would repeat the covers of 0 and 2**32 - 1
     if not _checks.is_integer(seed) or not 0 <= seed < 2 ** 32:
         raise ValueError(f"seed must be an integer in [0, 2**32) (it seeds the patch cover's tie-breaker), "
                          f"got {seed!r}")
-
-
-def _draw(num_points, seed, pin=False):
-    """round(U(0, 1) * range) in fixed point: torch's CPU generator (its uniform_ is serial), then the
-    arithmetic in numpy. Elementwise torch ops on 100 000 values run on an OpenMP team, and on a
-    worker thread that starts a second team beside the main thread's, whose spinning threads slowed
-    the host work of every later stage (RESULTS.md, 2026-12-21 eleventh session). np.rint rounds half
-    to even, as torch.round does."""
     gen = torch.Generator().manual_seed(int(seed))
-    u = torch.rand(num_points, generator=gen, dtype=torch.float64).numpy()
-    np.rint(u * (TIE_BREAK_RANGE * POTENTIAL_ONE), out=u)
-    out = torch.empty(num_points, dtype=torch.int64, pin_memory=pin)
-    out.numpy()[:] = u
-    return out
+    u = torch.rand(num_points, generator=gen, dtype=torch.float64)
+    return (u * (TIE_BREAK_RANGE * POTENTIAL_ONE)).round().long().to(device)
 
 
 def potential_increments(dist2, inner):
@@ -132,18 +89,16 @@ def patch_cover(points, patch_size=PATCH_SIZE, seed=0, first_candidates=512, max
                                                                max_candidates)])
 
 
-def cover_passes(points, patch_size=PATCH_SIZE, seed=0, first_candidates=512, max_candidates=1024, drawn=None):
+def cover_passes(points, patch_size=PATCH_SIZE, seed=0, first_candidates=512, max_candidates=1024):
     """`patch_cover` pass by pass: yields (centres, idx, dist2) of each pass's picks, in selection
     order, with their patches' neighbourhoods as `neighbourhoods` gives them (idx (P, k) int64 rows,
-    centre first; dist2 (P, k) ascending), so patches can be built without another search.
-    drawn: the `potential` function of initial_potential_later(m, seed) for m >= n, when the
-    tie-breakers were drawn ahead; None draws them here."""
+    centre first; dist2 (P, k) ascending), so patches can be built without another search."""
     _check(points, patch_size)
     _checks.check_integer("first_candidates", first_candidates)
     _checks.check_integer("max_candidates", max_candidates)
     n, inner = points.shape[0], inner_size(patch_size)
     device = points.device
-    potential = initial_potential(n, seed, device) if drawn is None else drawn(n).to(device, non_blocking=True)
+    potential = initial_potential(n, seed, device)
     covered = torch.zeros(n, dtype=torch.bool, device=device)
     slot = torch.full((n,), -1, dtype=torch.int64, device=device)  # a row's place among the candidates
     candidates = first_candidates

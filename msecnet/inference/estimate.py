@@ -20,7 +20,7 @@ from ..ops import _backend, _checks
 from ..patches import PATCH_SIZE, Patches, patches_from_neighbourhoods
 from ..utils import TooFewPointsError, close_at_count, parse_device, progress as progress_bar
 from . import graphs
-from .cover import cover_passes, initial_potential_later
+from .cover import cover_passes
 from .merge import MERGES, NormalMerger
 
 PRECISIONS = {"fp32": None, "tf32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
@@ -100,8 +100,6 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
     if any(p.device != device for p in model.parameters()):  # .to() would also drop the kept eval weights
         model = model.to(device)
     stage = _StageTimer(timings, device)
-    # on a CPU thread, beside the work up to the cover; pinned, so the cover's copy does not wait for it
-    drawn = initial_potential_later(tensor.shape[0], seed, pin=device.type == "cuda")
 
     xyz, inverse, _ = distinct_points(normalised(tensor, device))
     _check_count(tensor.shape[0], xyz.shape[0], patch_size)
@@ -123,7 +121,7 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
             merger = NormalMerger(xyz.shape[0], device, merge)
             queue = _PatchQueue()
             cover = _SideStream(device)
-            passes = cover_passes(xyz, patch_size, seed, *(cover_candidates or ()), drawn=drawn)
+            passes = cover_passes(xyz, patch_size, seed, *(cover_candidates or ()))
             bar = progress_bar(total=expected, desc="msecnet patches", unit="batch", disable=hide)
             while True:
                 with cover:  # the next pass and its patches, beside the batches in flight
@@ -406,15 +404,7 @@ class _BatchForward:
         self.usable = cuda_graphs is not False and device.type == "cuda" and _backend.native()
         self.record = self.usable and (cuda_graphs or num_batches >= 3)
         self.graphs = {}  # graph size -> the recorded graph, for this call
-        self._identity = None
-
-    @property
-    def identity(self):
-        """`graphs.identity(model)`, once per call at the first batch (~0.5 ms of host time, which there
-        overlaps the patches' kernels rather than delaying the cover's first pass)."""
-        if self._identity is None:
-            self._identity = graphs.identity(self.model)
-        return self._identity
+        self.identity = graphs.identity(model) if self.usable else None  # once per call: ~0.4 ms on a 2-core CPU
 
     def graph_size(self, n):
         """Full batches replay the batch-size graph. A shorter last batch replays the smallest one
