@@ -254,7 +254,6 @@ def model_rows(b, device):
         pool = lambda h=h: ops.neighbour_max(h, relu=True)
         b.row(f"neighbour_max {B * N}x{k} C={c}{tag}", "neighbour_max", pool, pool)
     if device.type == "cuda":  # the MSEC stream's first PN-conv layer at d_fused = 1024
-        idx9 = neighbours(flat, off, flat, off, 9, device)
         g, offset, weight = (torch.randn(*shape, device=device, dtype=torch.bfloat16)
                              for shape in [(B * N, 1024), (B * N, 9, 3), (1024, 3)])
         gol = lambda: ops.gather_offset_linear(g, idx9, offset, weight, relu=True)

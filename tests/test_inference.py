@@ -232,19 +232,22 @@ def test_torch_in_torch_out_same_seed_same_normals(numpy_normals, model, cloud):
     assert model.training is False
 
 
-def test_a_model_in_training_mode_runs_in_eval_mode_and_gets_its_mode_back(numpy_normals, model, cloud):
+def test_a_model_in_training_mode_runs_in_eval_mode_and_gets_its_modes_back(numpy_normals, model, cloud):
     """estimate_normals leaves a model that is wholly in eval mode alone (setting modes walks every
-    module); one in training mode, or with one submodule in it, runs in eval mode all the same."""
+    module); one in training mode, or with one submodule in it, runs in eval mode all the same and
+    gets each module's mode back."""
     twin = copy.deepcopy(model)
     twin.train()
     np.testing.assert_array_equal(estimate_normals(cloud, model=twin, device="cpu", patch_size=PATCH, seed=0),
                                   numpy_normals)
-    assert twin.training and all(m.training for m in twin.modules())
+    assert all(m.training for m in twin.modules())
     twin.eval()
-    twin.head[1].train()  # a BatchNorm left in training mode would normalise by the batch
+    pnconv = twin.fusion.alpha  # its forward reads self.training: unfolded layers, batch statistics
+    pnconv.train()
+    before = [m.training for m in twin.modules()]
     np.testing.assert_array_equal(estimate_normals(cloud, model=twin, device="cpu", patch_size=PATCH, seed=0),
                                   numpy_normals)
-    assert not any(m.training for m in twin.modules())
+    assert [m.training for m in twin.modules()] == before and pnconv.training
 
 
 def test_pipelined_stages_equal_their_plain_composition(model, cloud):

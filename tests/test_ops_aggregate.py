@@ -336,13 +336,15 @@ def test_neighbour_max_matches_reference(shape, dtype, relu, device, seed):
 
 def test_neighbour_max_gives_a_tie_to_its_first_slot_and_propagates_nan(device):
     x = torch.tensor([[[1.0, -2.0, 0.0], [3.0, -2.0, float("nan")], [3.0, -5.0, 1.0]]], device=device)
-    leaf = x.clone().requires_grad_()
-    out = mops.neighbour_max(leaf, relu=True)
-    assert out[0, :2].tolist() == [3.0, 0.0] and out[0, 2].isnan()
-    out.backward(torch.ones_like(out))
-    # 3.0 ties in slots 1 and 2: slot 1 takes it; relu clipped -2.0, so nothing flows; the NaN's slot
-    # takes the NaN's gradient
-    assert leaf.grad[0].tolist() == [[0.0, 0.0, 0.0], [1.0, 0.0, 1.0], [0.0, 0.0, 0.0]]
+    for backend in ("native", "reference"):  # the reference defines the same gradient
+        leaf = x.clone().requires_grad_()
+        with mops.use_backend(backend):
+            out = mops.neighbour_max(leaf, relu=True)
+        assert out[0, :2].tolist() == [3.0, 0.0] and out[0, 2].isnan()
+        out.backward(torch.ones_like(out))
+        # 3.0 ties in slots 1 and 2: slot 1 takes it; relu clipped -2.0, so nothing flows; the NaN's slot
+        # takes the NaN's gradient
+        assert leaf.grad[0].tolist() == [[0.0, 0.0, 0.0], [1.0, 0.0, 1.0], [0.0, 0.0, 0.0]], backend
     assert mops.neighbour_max(x)[0, 1] == -2.0
 
 
@@ -382,9 +384,14 @@ def test_neighbour_max_cuda_equals_cpu(dtype, seed):
             got = mops.neighbour_max(x.cuda(), relu)
             assert got.dtype == dtype
             torch.testing.assert_close(got.float().cpu(), want, rtol=0, atol=0, equal_nan=True)
-        # an odd channel offset: rows not 16-byte aligned take the one-channel path
+        # C - 1 channels (not a whole number of 16-byte packs) and a tensor that starts one element past
+        # a 16-byte boundary: both take the one-channel path
         torch.testing.assert_close(mops.neighbour_max(x.cuda()[:, :, 1:]).float().cpu(),
                                    mops.neighbour_max(x.float()[:, :, 1:]), rtol=0, atol=0, equal_nan=True)
+        shifted = torch.empty(x.numel() + 1, dtype=dtype, device="cuda")[1:].view(x.shape).copy_(x.cuda())
+        assert shifted.is_contiguous() and shifted.data_ptr() % 16 != 0
+        torch.testing.assert_close(mops.neighbour_max(shifted).float().cpu(), mops.neighbour_max(x.float()),
+                                   rtol=0, atol=0, equal_nan=True)
 
 
 def test_neighbour_max_opcheck_and_compile(device, seed):

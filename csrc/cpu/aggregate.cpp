@@ -164,9 +164,7 @@ std::tuple<at::Tensor, at::Tensor> gather_max_cpu(const at::Tensor& x, const at:
   return {values, argmax};
 }
 
-// Scatter through argmax without atomics: each thread owns a band of channels and walks the rows
-// in ascending order, so every sum has a fixed order whatever the number of threads. idx is only
-// checked here; the CUDA kernel needs it to invert the gather.
+// out[i] = max over the k slots of x[i] (through relu with apply_relu), NaN propagating.
 at::Tensor neighbour_max_cpu(const at::Tensor& x, bool apply_relu) {
   check_neighbour_max(x);
   const int64_t m = x.size(0), k = x.size(1), C = x.size(2);
@@ -196,6 +194,9 @@ at::Tensor neighbour_max_cpu(const at::Tensor& x, bool apply_relu) {
   return out;
 }
 
+// Scatter through argmax without atomics: each thread owns a band of channels and walks the rows
+// in ascending order, so every sum has a fixed order whatever the number of threads. idx is only
+// checked here; the CUDA kernel needs it to invert the gather.
 at::Tensor gather_max_backward_cpu(const at::Tensor& grad_out, const at::Tensor& argmax, const at::Tensor& idx,
                                    int64_t num_rows) {
   check_gather_max_backward(grad_out, argmax, idx, num_rows);

@@ -104,10 +104,10 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
     xyz, inverse, _ = distinct_points(normalised(tensor, device))
     _check_count(tensor.shape[0], xyz.shape[0], patch_size)
 
-    # eval mode for the call and the caller's mode after; setting a mode walks every module (~0.5 ms of
-    # host time while the GPU waits, at the start and at the end), so a model in eval mode is left alone
-    was_training = model.training
-    switch = any(module.training for module in model.modules())
+    # eval mode for the call, each module's own mode after; setting modes walks every module (~0.5 ms
+    # of host time while the GPU waits, at the start and at the end), so a model in eval mode is left alone
+    modes = [(module, module.training) for module in model.modules()]
+    switch = any(training for _, training in modes)
     if switch:
         model.eval()
     try:
@@ -143,7 +143,8 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
             normals = merger.result()[inverse]  # duplicates take their first copy's normal
     finally:
         if switch:
-            model.train(was_training)
+            for module, training in modes:
+                module.training = training
     if oriented:
         from ..surface.orient import orient_normals
         normals = orient_normals(tensor, normals, viewpoint=viewpoint)

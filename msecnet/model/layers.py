@@ -63,6 +63,9 @@ def interpolation(query_xyz, ref_xyz, k=3):
     return Interpolation(rows, ops.inverse_distance_weights(dist2))
 
 
+_MAX_NEIGHBOUR_MAX_SLOTS = 64  # the model's neighbourhoods have 9 or 16 (20 in the DGCNN ablation)
+
+
 def max_over_neighbours(x, relu=False):
     """max over dim 1 of (m, k, C) rows, through relu when asked (max_j relu(h_j) = relu(max_j h_j),
     k times fewer values). With a gradient to compute, torch.max's backward: that scatters the
@@ -81,8 +84,6 @@ def max_over_neighbours(x, relu=False):
         return ops.neighbour_max(x, relu)
     return F.relu(out) if relu else out
 
-
-_MAX_NEIGHBOUR_MAX_SLOTS = 64  # the model's neighbourhoods have 9 or 16 (20 in the DGCNN ablation)
 
 
 def fold_batchnorm(weight, bias, bn):

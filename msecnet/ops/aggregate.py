@@ -41,7 +41,9 @@ def gather_max_reference(x, idx):
 
 
 def neighbour_max_reference(x, relu=False):
-    out = x.amax(1)
+    # argmax: the first maximal slot (a NaN's, where there is one) takes the whole gradient, as in the
+    # kernels (amax would split it among ties, and spread a NaN over the row)
+    out = x.gather(1, x.argmax(1, keepdim=True)).squeeze(1)
     return torch.relu(out) if relu else out
 
 
@@ -176,13 +178,13 @@ def _neighbour_max_setup(ctx, inputs, output):
 
 def _neighbour_max_backward(ctx, grad_out):
     """The whole gradient to the first slot holding the max (a NaN where the max is NaN); none where
-    relu clipped it. Found again from x and the output, so the forward keeps no (m, C) argmax."""
+    relu clipped it. The slot is found again from x and the output, so the forward writes no argmax."""
     x, out = ctx.saved_tensors
     o = out.unsqueeze(1)
     hit = (x == o) | (torch.isnan(x) & torch.isnan(o))
-    first = hit & (hit.cumsum(1) == 1)
+    first = hit.to(torch.uint8).argmax(1, keepdim=True)  # argmax takes the first of equal values
     grad = torch.where(out <= 0, 0, grad_out) if ctx.relu else grad_out  # relu's backward, as torch.relu's
-    return torch.where(first, grad.unsqueeze(1), 0).to(x.dtype), None
+    return torch.zeros_like(x).scatter_(1, first, grad.unsqueeze(1).to(x.dtype)), None
 
 
 def _gol_setup(ctx, inputs, output):
