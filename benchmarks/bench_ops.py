@@ -246,13 +246,14 @@ def model_rows(b, device):
         b.row("  (fwd+bwd)", "gather_offset_linear_backward", fwd_bwd(gol, g, offset, weight),
               fwd_bwd(gol, g, offset, weight))
     # The PN-conv's pooling over the rows its second product wrote, at the model's widths (the MSEC
-    # stream's d_fused = 256 and 1024 on CUDA), in the dtype inference runs; the reference is amax + relu.
+    # stream's d_fused = 256 and 1024 on CUDA), in the dtype inference runs.
     widths = [(16, 64), (9, 256)] + ([(9, 1024)] if device.type == "cuda" else [])
     dtype, tag = (torch.bfloat16, " bf16") if device.type == "cuda" else (torch.float32, "")
     for k, c in widths:
         h = torch.randn(B * N, k, c, device=device, dtype=dtype)
         pool = lambda h=h: ops.neighbour_max(h, relu=True)
-        b.row(f"neighbour_max {B * N}x{k} C={c}{tag}", "neighbour_max", pool, pool)
+        # against amax + relu, what the layers ran before (the reference op's argmax + gather is slower)
+        b.row(f"neighbour_max {B * N}x{k} C={c}{tag}", "neighbour_max", pool, lambda h=h: torch.relu(h.amax(1)))
     if device.type == "cuda":  # the MSEC stream's first PN-conv layer at d_fused = 1024
         g, offset, weight = (torch.randn(*shape, device=device, dtype=torch.bfloat16)
                              for shape in [(B * N, 1024), (B * N, 9, 3), (1024, 3)])
