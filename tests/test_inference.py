@@ -82,6 +82,23 @@ def test_batched_cover_equals_sequential_definition(shape, seed, device):
                                        max_candidates=cap), expected)
 
 
+def test_kept_tie_breaker_draws_equal_fresh_ones(device):
+    """initial_potential keeps its last draw and serves smaller clouds of that seed from it: the CPU
+    generator's first n of a longer draw must be its draw of n (torch's CPU uniform_ is serial; this
+    pins it), and what it returns must be a copy, since the cover adds to it in place."""
+    from msecnet.inference import cover
+    for seed in (0, 12345, 2 ** 32 - 1):
+        cover._kept_draws.clear()
+        u = torch.rand(100_003, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+        definition = (u * (cover.TIE_BREAK_RANGE * cover.POTENTIAL_ONE)).round().long()
+        first = cover.initial_potential(100_003, seed, device)
+        assert torch.equal(first.cpu(), definition)
+        first += 7  # the caller's tensor is its own
+        for n in (1, 15, 16, 17, 999, 65_537, 100_003):
+            assert torch.equal(cover.initial_potential(n, seed, device).cpu(), definition[:n]), (seed, n)
+        assert torch.equal(cover.initial_potential(200_000, seed, "cpu")[:100_003], definition)  # a longer draw
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
 def test_cover_replay_kernel_equals_its_reference(seed, device):
     from msecnet.inference.cover import replay_reference

@@ -38,14 +38,28 @@ def inner_size(patch_size):
 
 
 def initial_potential(num_points, seed, device):
-    """The seeded tie-breaker, drawn on the CPU so a seed gives the same potentials on every device."""
+    """The seeded tie-breaker, drawn on the CPU so a seed gives the same potentials on every device.
+    The last draw of up to _KEPT_DRAW points is kept for later calls with its seed: the CPU generator's
+    first n of a longer draw are its draw of n (tested), so a cloud no larger than the last one takes
+    a copy of a slice rather than a new draw (~1 ms of CPU for 100 000 points, with the GPU waiting)."""
     # torch's CPU generator keeps 32 bits of a seed: 2**32 and -1 would repeat the covers of 0 and 2**32 - 1
     if not _checks.is_integer(seed) or not 0 <= seed < 2 ** 32:
         raise ValueError(f"seed must be an integer in [0, 2**32) (it seeds the patch cover's tie-breaker), "
                          f"got {seed!r}")
-    gen = torch.Generator().manual_seed(int(seed))
-    u = torch.rand(num_points, generator=gen, dtype=torch.float64)
-    return (u * (TIE_BREAK_RANGE * POTENTIAL_ONE)).round().long().to(device)
+    seed = int(seed)
+    kept = _kept_draws.get(seed)
+    if kept is None or kept.numel() < num_points:
+        gen = torch.Generator().manual_seed(seed)
+        u = torch.rand(num_points, generator=gen, dtype=torch.float64)
+        kept = (u * (TIE_BREAK_RANGE * POTENTIAL_ONE)).round().long()
+        if num_points <= _KEPT_DRAW:
+            _kept_draws.clear()  # one seed's draw at a time
+            _kept_draws[seed] = kept
+    return kept[:num_points].to(device, copy=True)  # a copy: the cover adds to it in place
+
+
+_KEPT_DRAW = 1 << 20  # points (8 MB of int64)
+_kept_draws = {}  # seed -> its last fixed-point draw, for initial_potential
 
 
 def potential_increments(dist2, inner):
