@@ -177,12 +177,11 @@ def _neighbour_max_setup(ctx, inputs, output):
 
 
 def _neighbour_max_backward(ctx, grad_out):
-    """The whole gradient to the first slot holding the max (a NaN where the max is NaN); none where
-    relu clipped it. The slot is found again from x and the output, so the forward writes no argmax."""
+    """The whole gradient to the first slot holding the max (the first NaN where there is one); none
+    where relu clipped it. The slot is found again by argmax (first of equal values, NaN propagating,
+    as the kernels pick), so the forward writes no argmax."""
     x, out = ctx.saved_tensors
-    o = out.unsqueeze(1)
-    hit = (x == o) | (torch.isnan(x) & torch.isnan(o))
-    first = hit.to(torch.uint8).argmax(1, keepdim=True)  # argmax takes the first of equal values
+    first = x.argmax(1, keepdim=True)
     grad = torch.where(out <= 0, 0, grad_out) if ctx.relu else grad_out  # relu's backward, as torch.relu's
     return torch.zeros_like(x).scatter_(1, first, grad.unsqueeze(1).to(x.dtype)), None
 
