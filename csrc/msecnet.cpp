@@ -49,13 +49,26 @@ TORCH_LIBRARY(msecnet, m) {
   // finds the first maximal slot again, Python side). Returns (m, C).
   m.def("neighbour_max(Tensor x, bool relu=False) -> Tensor");
 
-  // ---- the replay step of the full-cloud patch cover (csrc/{cpu,cuda}/cover*) ----
+  // ---- one pass of the full-cloud patch cover (csrc/{cpu,cuda}/cover*; msecnet/inference/cover.py) ----
+  // The pass's table, for m candidate rows (of a cloud of num_points) with their k-NN idx (m, k),
+  // centre first, and dist2 (m, k) ascending: increments (m, inner) int64, the fixed-point
+  // round(2**32 (1 - d²/d²_max)²) of each patch's nearest `inner` points (d²_max = the inner-th
+  // distance; the centre gets exactly 2**32), and among (m, m) int64, among[s, j] = what choosing
+  // candidate s adds to candidate j (0 where rows[j] is not among s's inner points).
+  m.def("cover_table(Tensor idx, Tensor dist2, Tensor rows, int num_points, int inner) -> (Tensor, Tensor)");
   // Picks candidate slots in the reference cover's order: the smallest (potential, row) each step,
   // adding among[pick] (m, m) to the potentials, while it beats bound = (potential, row) of the first
   // non-candidate ((-1, -1): no bound, at most m picks). int64 tensors on one device. Returns
   // (picks (m,): the slots in order, -1 after the last; count (1,): how many), fixed shapes, so
   // that on CUDA nothing waits for the device.
   m.def("cover_replay(Tensor potential, Tensor rows, Tensor bound, Tensor among) -> (Tensor, Tensor)");
+  // Commits the picks of cover_replay: the cover keeps picks[:taken], taken = count, or fewer where the
+  // cover is complete sooner (at the first pick after which every point lies in a patch: done = 1).
+  // Marks their patches' points in covered (num_points,) bool and adds their increments (m, inner) to
+  // potential (num_points,) int64, both in place; idx (m, k) as for cover_table. Returns (taken, done),
+  // (2,) int64, on the device: the pass's one host sync reads it.
+  m.def("cover_commit(Tensor picks, Tensor count, Tensor idx, Tensor increments, Tensor(a!) covered, "
+        "Tensor(b!) potential) -> Tensor");
 
   // ---- the merge of full-cloud inference (csrc/{cpu,cuda}/merge*) ----
   // pred (n, 3) float32 with each point's entries folded in entry order: for every e with rows[e] = r,

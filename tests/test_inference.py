@@ -125,6 +125,97 @@ def test_cover_replay_kernel_equals_its_reference(seed, device):
             ops._lib.ops().cover_replay(*args[:3], args[3].cpu())
 
 
+def _cover_pass_inputs(seed, device, m, k=60, n=3000):
+    """A cover pass's inputs in mid-cover: m candidates of a cloud in which rows 100..179 are copies of
+    one point (row 100 is a candidate, so one patch is all duplicates, d²_max = 0), their k-NN, and
+    potentials after some earlier picks."""
+    from msecnet.inference.cover import initial_potential
+    gen = torch.Generator().manual_seed(seed)
+    points = torch.rand(n, 3, generator=gen)
+    points[100:180] = points[100]
+    potential = initial_potential(n, seed, "cpu") + (torch.randint(0, 3, (n,), generator=gen) << 32)
+    cand = torch.sort(potential, stable=True).indices[:m]
+    if not (cand == 100).any():
+        cand[0] = 100
+    points, potential, cand = points.to(device), potential.to(device), cand.to(device)
+    idx, dist2 = neighbourhoods(points, cand, k)
+    return points, potential, cand, idx, dist2
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_cover_table_kernel_equals_its_reference(seed, device):
+    from msecnet.inference.cover import table_reference
+    n, k = 3000, 60
+    for m in (1, 2, 37, 300):
+        _, _, cand, idx, dist2 = _cover_pass_inputs(seed, device, m, k, n)
+        for inner, d2 in ((1, dist2), (42, dist2), (k, dist2), (42, dist2.double())):
+            increments, among = ops._lib.ops().cover_table(idx, d2, cand, n, inner)
+            expected_increments, expected_among = table_reference(idx, d2, cand, n, inner)
+            assert increments.dtype == among.dtype == torch.int64 and among.shape == (m, m)
+            assert torch.equal(increments, expected_increments) and torch.equal(among, expected_among), (m, inner)
+        assert (increments[:, 0] == 1 << 32).all()  # a centre adds exactly 1 to itself
+    all_copies = dist2[:, -1] == 0
+    assert all_copies.any() and (increments[all_copies] == 1 << 32).all()  # all-duplicate patch: every weight 1
+    empty = ops._lib.ops().cover_table(idx[:0], dist2[:0], cand[:0], n, 5)
+    assert empty[0].shape == (0, 5) and empty[1].shape == (0, 0)
+    torch.library.opcheck(torch.ops.msecnet.cover_table.default, (idx, dist2, cand, n, 42))
+    with pytest.raises(RuntimeError, match="inner must lie in"):
+        ops._lib.ops().cover_table(idx, dist2, cand, n, k + 1)
+    with pytest.raises(RuntimeError, match="dist2 must be"):
+        ops._lib.ops().cover_table(idx, dist2[:, :-1], cand, n, 5)
+    with pytest.raises(RuntimeError, match="rows must be"):
+        ops._lib.ops().cover_table(idx, dist2, cand[:-1], n, 5)
+    if idx.is_cpu:  # CUDA checks indices with a device-side assert
+        with pytest.raises(RuntimeError, match="idx holds indices"):
+            ops._lib.ops().cover_table(idx, dist2, cand, int(idx.max()), 5)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_cover_commit_kernel_equals_its_reference(seed, device):
+    """The commit of real replays and of made-up picks, from covers nearly empty to nearly complete:
+    the kept picks, the flag, and the covered marks and potentials it leaves, against tensor ops."""
+    from msecnet.inference.cover import commit_reference
+    gen = torch.Generator().manual_seed(seed)
+    n, k = 3000, 60
+    for m in (1, 37, 300):
+        _, potential, cand, idx, dist2 = _cover_pass_inputs(seed, device, m, k, n)
+        increments, among = ops._lib.ops().cover_table(idx, dist2, cand, n, 42)
+        replayed = ops._lib.ops().cover_replay(potential[cand], cand, torch.full((2,), -1, device=device), among)
+        count = int(torch.randint(0, m + 1, (1,), generator=gen))
+        made_up = torch.full((m,), -1, dtype=torch.int64)
+        made_up[:count] = torch.randperm(m, generator=gen)[:count]
+        for picks, count in (replayed, (made_up.to(device), torch.tensor([count], device=device))):
+            in_patches = torch.zeros(n, dtype=torch.bool, device=device)
+            in_patches[idx[picks[:int(count)]].reshape(-1)] = True
+            for covered in (torch.zeros(n, dtype=torch.bool, device=device), ~in_patches,  # complete at some pick
+                            torch.rand(n, generator=gen).to(device) < 0.9, torch.ones(n, dtype=torch.bool, device=device)):
+                got_covered, got_potential = covered.clone(), potential.clone()
+                got = ops._lib.ops().cover_commit(picks, count, idx, increments, got_covered, got_potential)
+                expected_covered, expected_potential = covered.clone(), potential.clone()
+                expected = commit_reference(picks, count, idx, increments, expected_covered, expected_potential)
+                assert got.dtype == torch.int64 and got.device == idx.device
+                assert torch.equal(got, expected), (m, got, expected)
+                assert torch.equal(got_covered, expected_covered) and torch.equal(got_potential, expected_potential)
+            assert got.tolist() == [0, 1]  # everything covered before: nothing to keep
+    args = (picks, count, idx, increments, covered.clone(), potential.clone())
+    torch.library.opcheck(torch.ops.msecnet.cover_commit.default, args)
+    with pytest.raises(RuntimeError, match="picks must be"):
+        ops._lib.ops().cover_commit(picks[:-1], *args[1:])
+    with pytest.raises(RuntimeError, match="covered must be"):
+        ops._lib.ops().cover_commit(*args[:4], covered.long(), args[5])
+    if idx.is_cpu:
+        with pytest.raises(RuntimeError, match="is not a slot"):
+            ops._lib.ops().cover_commit(torch.full_like(picks, m), torch.tensor([1]), *args[2:])
+
+
+def test_cover_reference_backend_equals_the_kernels(device):
+    """The pure-PyTorch table and commit drive the same cover as the compiled ops."""
+    points = CLOUDS["plane_duplicates"](4).to(device)
+    native = patch_cover(points, patch_size=100, seed=4, first_candidates=16, max_candidates=64)
+    with ops.use_backend("reference"):
+        assert torch.equal(patch_cover(points, patch_size=100, seed=4, first_candidates=16, max_candidates=64), native)
+
+
 def test_cover_with_more_duplicates_than_a_patch():
     points = torch.cat([torch.zeros(60, 3), torch.rand(300, 3)])  # 60 copies > patch of 40
     centers = patch_cover(points, patch_size=40, seed=3)

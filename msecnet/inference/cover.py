@@ -16,8 +16,9 @@ non-candidate has a larger key than b, and keys only grow, so as long as the sma
 (after the increments of the centres picked so far) is below b's key, that candidate is the
 reference's next argmin. The pass therefore replays the reference's steps on the m candidates alone:
 one batched kNN gives every candidate's patch, an m x m table holds what each candidate adds to the
-others, and the replay (a few hundred integer steps, `replay`, on the points' device) picks centres
-until the next one would not beat b. It stops early where the reference stops, at the first centre
+others (`table`), and the replay (a few hundred integer steps, `replay`, on the points' device) picks
+centres until the next one would not beat b; `commit` applies the picks. Each of the three is one
+compiled op: as tensor ops they were ~50 launches a pass, whose host time the GPU waited for. It stops early where the reference stops, at the first centre
 after which every point is covered. One host sync per pass (how many picks, and where the cover is
 complete); 3 passes for 100 000 points with the default candidate counts.
 """
@@ -114,43 +115,56 @@ def cover_passes(points, patch_size=PATCH_SIZE, seed=0, first_candidates=512, ma
     device = points.device
     potential = initial_potential(n, seed, device)
     covered = torch.zeros(n, dtype=torch.bool, device=device)
-    slot = torch.full((n,), -1, dtype=torch.int64, device=device)  # a row's place among the candidates
+    no_bound = torch.full((2,), -1, dtype=torch.int64, device=device)
     candidates = first_candidates
     while True:
         order = torch.sort(potential, stable=True).indices  # (potential, index) order
         m = min(candidates, n)
         cand = order[:m]
         idx, dist2 = neighbourhoods(points, cand, patch_size)
-        increments = potential_increments(dist2, inner)
-        # increments[s, j]: what choosing candidate s adds to candidate j (a point is once per patch).
-        # Points that are not candidates land in a spare column m, cut off after: a boolean mask
-        # would cost a host sync.
-        slot[cand] = torch.arange(m, device=device)
-        hit = slot[idx[:, :inner]]
-        slot[cand] = -1
-        among = torch.zeros(m, m + 1, dtype=torch.int64, device=device)
-        among.scatter_(1, torch.where(hit >= 0, hit, m), increments)
-        among = among[:, :m]
-        if m < n:  # the first non-candidate bounds what the replay can be sure of
-            bound = torch.stack([potential[order[m]], order[m]])
+        increments, among = table(idx, dist2, cand, n, inner)
+        if m < n:  # the first non-candidate bounds what the replay can be sure of (slices: no host sync)
+            first_out = order[m:m + 1]
+            bound = torch.cat([potential[first_out], first_out])
         else:
-            bound = torch.full((2,), -1, dtype=torch.int64, device=device)
+            bound = no_bound
         picks, count = replay(potential[cand], cand, bound, among)  # picks: m slots, -1 after `count`
-        # the reference stops as soon as every point is covered: cut the picks there
-        never = torch.iinfo(torch.int64).max
-        rank = torch.where(picks >= 0, torch.arange(m, device=device), never)
-        first_cover = torch.full((n,), never, dtype=torch.int64, device=device)
-        first_cover.scatter_reduce_(0, idx[picks.clamp_min(0)].reshape(-1), rank.repeat_interleave(patch_size), "amin")
-        last_needed = torch.where(covered, -1, first_cover).max()
-        count, last_needed = torch.stack([count[0], last_needed]).tolist()  # the pass's one sync
-        done = last_needed < count
-        picks = picks[:last_needed + 1] if done else picks[:count]
-        covered[idx[picks].reshape(-1)] = True
-        potential.index_add_(0, idx[picks, :inner].reshape(-1), increments[picks].reshape(-1))
+        taken, done = commit(picks, count, idx, increments, covered, potential).tolist()  # the pass's one sync
+        picks = picks[:taken]
         yield cand[picks], idx[picks], dist2[picks]
         if done:
             return
-        candidates = min(max(2 * picks.numel(), 32), max_candidates)
+        candidates = min(max(2 * taken, 32), max_candidates)
+
+
+def table(idx, dist2, rows, num_points, inner):
+    """A pass's candidate table (int64 tensors of one device): the increments (m, inner) of the m
+    candidates' patches (`potential_increments`) and among (m, m), among[s, j] = what choosing
+    candidate s adds to candidate j (a point is once per patch). idx (m, k) are the candidates'
+    neighbourhoods (centre first), dist2 (m, k) their squared distances, rows (m,) the candidates'
+    distinct rows of the cloud of `num_points`. The compiled op (csrc/{cpu,cuda}/cover*) or, on the
+    reference backend, `table_reference`."""
+    if not _backend.native():
+        return table_reference(idx, dist2, rows, num_points, inner)
+    return ops().cover_table(idx.contiguous(), dist2.contiguous(), rows.contiguous(), num_points, inner)
+
+
+@register_fake("cover_table")
+def _table_fake(idx, dist2, rows, num_points, inner):
+    return idx.new_empty((idx.shape[0], inner)), idx.new_empty((idx.shape[0], idx.shape[0]))
+
+
+def table_reference(idx, dist2, rows, num_points, inner):
+    """`table` in tensor ops."""
+    m = rows.numel()
+    increments = potential_increments(dist2, inner)
+    slot = torch.full((num_points,), -1, dtype=torch.int64, device=idx.device)  # a row's place among the candidates
+    slot[rows] = torch.arange(m, device=idx.device)
+    hit = slot[idx[:, :inner]]
+    # points that are not candidates land in a spare column m, cut off after
+    among = torch.zeros(m, m + 1, dtype=torch.int64, device=idx.device)
+    among.scatter_(1, torch.where(hit >= 0, hit, m), increments)
+    return increments, among[:, :m]
 
 
 def replay(potential, rows, bound, among):
@@ -188,3 +202,37 @@ def replay_reference(potential, rows, bound, among):
     padded = torch.full((len(rows),), -1, dtype=torch.int64)
     padded[:len(picks)] = torch.tensor(picks, dtype=torch.int64)
     return padded.to(device), torch.tensor([len(picks)], device=device)
+
+
+def commit(picks, count, idx, increments, covered, potential):
+    """Commit a replay's picks: the cover keeps picks[:taken], all `count` of them, or fewer where the
+    reference stops sooner (at the first pick after which every point is covered: done). Marks their
+    patches in `covered` (n,) bool and adds their increments to `potential` (n,) int64, in place.
+    Returns (taken, done) as a (2,) int64 tensor on the device. The compiled op or `commit_reference`."""
+    if not _backend.native():
+        return commit_reference(picks, count, idx, increments, covered, potential)
+    return ops().cover_commit(picks, count, idx.contiguous(), increments.contiguous(), covered, potential)
+
+
+@register_fake("cover_commit")
+def _commit_fake(picks, count, idx, increments, covered, potential):
+    return picks.new_empty((2,))
+
+
+def commit_reference(picks, count, idx, increments, covered, potential):
+    """`commit` in tensor ops."""
+    m, k = idx.shape
+    device = idx.device
+    never = torch.iinfo(torch.int64).max
+    slots = torch.arange(m, device=device)
+    rank = torch.where(slots < count, slots, never)  # the picks' order; unused slots never cover anything
+    first_cover = torch.full((covered.numel(),), never, dtype=torch.int64, device=device)
+    first_cover.scatter_reduce_(0, idx[picks.clamp_min(0)].reshape(-1), rank.repeat_interleave(k), "amin")
+    minus_one = torch.full((1,), -1, dtype=torch.int64, device=device)  # also the answer of an empty cloud
+    last_needed = torch.cat([torch.where(covered, -1, first_cover), minus_one]).max()
+    done = last_needed < count[0]
+    taken = torch.where(done, last_needed + 1, count[0])
+    kept = picks[slots < taken]
+    covered[idx[kept].reshape(-1)] = True
+    potential.index_add_(0, idx[kept, :increments.shape[1]].reshape(-1), increments[kept].reshape(-1))
+    return torch.stack([taken, done.long()])
