@@ -477,6 +477,21 @@ def test_cover_candidate_counts_must_be_positive():
             patch_cover(points, patch_size=20, **bad)
 
 
+def test_the_graph_key_walks_every_parameter_and_buffer(model):
+    """The one-pass walk that keys CUDA graphs (and checks devices) finds what parameters() and
+    buffers() find, and the key changes with any of them."""
+    from msecnet.inference import graphs
+    tensors = graphs.model_tensors(model.modules())
+    expected = {id(t) for t in (*model.parameters(), *model.buffers())}
+    assert {id(t) for t in tensors} == expected and len(tensors) == len(expected)
+    before = graphs.identity(model)
+    assert graphs.identity(model, tensors) == before
+    buffer = next(b for b in model.buffers() if b.is_floating_point())
+    buffer.add_(0)  # in place: a new version
+    assert graphs.identity(model) != before
+    buffer.sub_(0)
+
+
 def test_a_short_last_batch_replays_a_smaller_graph(model):
     from msecnet.inference.estimate import _BatchForward
     forward = _BatchForward(model, "fp32", torch.device("cpu"), 128, PATCH, None, False, 4)

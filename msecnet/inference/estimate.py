@@ -97,8 +97,11 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
     if model is None:
         from ..pretrained import load_pretrained
         model = load_pretrained(device=device)
-    if any(p.device != device for p in model.parameters()):  # .to() would also drop the kept eval weights
+    modules = list(model.modules())  # walked once here for the device, the modes and the graph key
+    tensors = graphs.model_tensors(modules)
+    if any(t.device != device for t in tensors):  # .to() would also drop the kept eval weights
         model = model.to(device)
+        tensors = graphs.model_tensors(modules)  # .to() replaces the buffers
     stage = _StageTimer(timings, device)
 
     xyz, inverse, _ = distinct_points(normalised(tensor, device))
@@ -106,14 +109,15 @@ def estimate_normals(points, model=None, device=None, precision="fp32", batch_si
 
     # eval mode for the call, each module's own mode after; setting modes walks every module (~0.5 ms
     # of host time while the GPU waits, at the start and at the end), so a model in eval mode is left alone
-    modes = [(module, module.training) for module in model.modules()]
+    modes = [(module, module.training) for module in modules]
     switch = any(training for _, training in modes)
     if switch:
         model.eval()
     try:
         with torch.inference_mode(), _tf32(False):  # patches, rotations and merge in strict fp32
             expected = -(-int(_PATCHES_PER_POINT * xyz.shape[0] / patch_size) // batch_size)  # batches
-            forward = _BatchForward(model, precision, device, batch_size, patch_size, cuda_graphs, compile, expected)
+            forward = _BatchForward(model, precision, device, batch_size, patch_size, cuda_graphs, compile, expected,
+                                    tensors)
             if progress is None:  # None lets the bar decide by whether stderr is a terminal
                 hide = True if expected < _SHOW_BAR_FROM else None
             else:
@@ -395,9 +399,11 @@ class _BatchForward:
     batches: each graph size is first run eagerly as the warm-up (and the compilation), then
     captured; recorded graphs are reused by later calls. A shorter last batch gets a graph of its
     own size only from the second time that size is asked for (a one-off cloud would pay a capture
-    it never replays); until then it replays the full-batch graph, padded."""
+    it never replays); until then it replays the full-batch graph, padded. tensors: the model's
+    parameters and buffers (`graphs.model_tensors`) when the caller has them, for the graph key."""
 
-    def __init__(self, model, precision, device, batch_size, patch_size, cuda_graphs, compile, num_batches):
+    def __init__(self, model, precision, device, batch_size, patch_size, cuda_graphs, compile, num_batches,
+                 tensors=None):
         self.model, self.precision, self.device, self.batch_size = model, precision, device, batch_size
         self.compile = compile
         self.net = torch.compile(model, dynamic=False) if compile else model
@@ -405,7 +411,7 @@ class _BatchForward:
         self.usable = cuda_graphs is not False and device.type == "cuda" and _backend.native()
         self.record = self.usable and (cuda_graphs or num_batches >= 3)
         self.graphs = {}  # graph size -> the recorded graph, for this call
-        self.identity = graphs.identity(model) if self.usable else None  # once per call: ~0.4 ms on a 2-core CPU
+        self.identity = graphs.identity(model, tensors) if self.usable else None  # once per call
 
     def graph_size(self, n):
         """Full batches replay the batch-size graph. A shorter last batch replays the smallest one
