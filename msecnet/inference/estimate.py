@@ -291,11 +291,11 @@ def distinct_points(xyz):
     run = bits[order]
     starts = torch.ones(n, dtype=torch.bool, device=xyz.device)
     starts[1:] = (run[1:] != run[:-1]).any(1)
-    first = order[starts]  # the lowest row of each group: the sorts are stable
+    positions = torch.arange(n, device=xyz.device)
+    group_start = torch.where(starts, positions, 0).cummax(0).values  # where each sorted row's group begins
     copy_of = torch.empty_like(order)
-    copy_of[order] = first[starts.cumsum(0) - 1]
-    kept = torch.zeros(n, dtype=torch.bool, device=xyz.device)
-    kept[first] = True
+    copy_of[order] = order[group_start]  # the group's first row is its lowest: the sorts are stable
+    kept = copy_of == positions
     first_rows = kept.nonzero().squeeze(1)  # the one host sync that xyz[kept] would make
     return xyz[first_rows], (kept.cumsum(0) - 1)[copy_of], first_rows
 
