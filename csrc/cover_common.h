@@ -15,6 +15,7 @@ constexpr double kPotentialOne = 4294967296.0;  // 2**32: the fixed-point scale 
 
 // round(2**32 (1 - d2 / d2_max)²) in float64, as `potential_increments` computes it: no product here
 // feeds an addition, so no contraction into an FMA can change a bit; the scale is a power of two.
+// (A NaN distance gives 0 here where torch gives INT64_MIN: the kNN of finite points has none.)
 C10_HOST_DEVICE inline int64_t potential_increment(double d2, double d2_max) {
   d2_max = d2_max > DBL_MIN ? d2_max : DBL_MIN;  // an all-duplicate patch: every weight 1
   double w = 1.0 - d2 / d2_max;
@@ -33,8 +34,9 @@ inline void check_cover_table(const at::Tensor& idx, const at::Tensor& dist2, co
   for (const at::Tensor* t : {&dist2, &rows}) check_on(*t, idx, "cover_table");
   MSECNET_CHECK(idx.dim() == 2 && idx.scalar_type() == at::kLong && idx.is_contiguous(),
                 "cover_table's idx must be a contiguous (m, k) int64 tensor, got ", idx.scalar_type(), " ", idx.sizes());
-  MSECNET_CHECK(dist2.sizes() == idx.sizes() && at::isFloatingType(dist2.scalar_type()) && dist2.is_contiguous(),
-                "cover_table's dist2 must be a contiguous floating tensor shaped like idx ", idx.sizes(), ", got ",
+  MSECNET_CHECK(dist2.sizes() == idx.sizes() && (dist2.scalar_type() == at::kFloat || dist2.scalar_type() == at::kDouble) &&
+                dist2.is_contiguous(), "cover_table's dist2 must be a contiguous float32 or float64 tensor shaped like idx ",
+                idx.sizes(), ", got ",
                 dist2.scalar_type(), " ", dist2.sizes());
   MSECNET_CHECK(rows.dim() == 1 && rows.numel() == idx.size(0) && rows.scalar_type() == at::kLong &&
                 rows.is_contiguous(), "cover_table's rows must be (m,) = (", idx.size(0), ",) int64, got ",

@@ -483,13 +483,12 @@ def test_the_graph_key_walks_every_parameter_and_buffer(model):
     from msecnet.inference import graphs
     tensors = graphs.model_tensors(model.modules())
     expected = {id(t) for t in (*model.parameters(), *model.buffers())}
-    assert {id(t) for t in tensors} == expected and len(tensors) == len(expected)
+    assert {id(t) for t in tensors} == expected  # a tensor shared by two modules may come twice
     before = graphs.identity(model)
     assert graphs.identity(model, tensors) == before
     buffer = next(b for b in model.buffers() if b.is_floating_point())
     buffer.add_(0)  # in place: a new version
     assert graphs.identity(model) != before
-    buffer.sub_(0)
 
 
 def test_a_short_last_batch_replays_a_smaller_graph(model):

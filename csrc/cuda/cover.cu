@@ -1,6 +1,6 @@
 // One pass of the batched patch cover on CUDA (msecnet/inference/cover.py, `cover_passes`), as in
 // csrc/cpu/cover.cpp. The table and the commit are a few kernels each where the tensor ops they replace
-// were ~50 launches a pass, paid for in host time while the GPU waited (the pass is on the critical
+// were ~50 of the pass's ~75 launches, paid for in host time while the GPU waited (the pass is on the critical
 // path of full-cloud inference). The replay runs its sequential steps in one block next to the
 // pass's table, so the pass neither copies its (m, m) table to the host nor waits for the device
 // before the next step is queued. Each step is a block-wide argmin over the candidates and one row of
@@ -114,7 +114,7 @@ __device__ __forceinline__ void assert_point(int64_t p, int64_t n) {
   CUDA_KERNEL_ASSERT_MSG(p >= 0 && p < n, "msecnet: cover index out of range (valid: rows 0..num_points-1)");
 }
 
-__global__ void set_slots_kernel(const int64_t* __restrict__ rows, int32_t* __restrict__ slot, int64_t m, int64_t n) {
+__global__ void __launch_bounds__(kThreads) set_slots_kernel(const int64_t* __restrict__ rows, int32_t* __restrict__ slot, int64_t m, int64_t n) {
   GRID_STRIDE(j, m) {
     assert_point(rows[j], n);
     slot[rows[j]] = static_cast<int32_t>(j);
@@ -145,7 +145,8 @@ std::tuple<at::Tensor, at::Tensor> cover_table_cuda(const at::Tensor& idx, const
   at::Tensor increments = at::empty({m, inner}, idx.options());
   at::Tensor among = at::zeros({m, m}, idx.options());
   if (m == 0) return {increments, among};
-  at::Tensor slot = at::full({num_points}, -1, idx.options().dtype(at::kInt));  // a row's place among the candidates
+  // a row's place among the candidates: an O(n) fill each pass (one kernel), as the pass's sort is anyway
+  at::Tensor slot = at::full({num_points}, -1, idx.options().dtype(at::kInt));
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
   set_slots_kernel<<<blocks_for(m), kThreads, 0, stream>>>(rows.const_data_ptr<int64_t>(),
                                                            slot.mutable_data_ptr<int32_t>(), m, num_points);

@@ -18,9 +18,10 @@ reference's next argmin. The pass therefore replays the reference's steps on the
 one batched kNN gives every candidate's patch, an m x m table holds what each candidate adds to the
 others (`table`), and the replay (a few hundred integer steps, `replay`, on the points' device) picks
 centres until the next one would not beat b; `commit` applies the picks. Each of the three is one
-compiled op: as tensor ops they were ~50 launches a pass, whose host time the GPU waited for. It stops early where the reference stops, at the first centre
-after which every point is covered. One host sync per pass (how many picks, and where the cover is
-complete); 3 passes for 100 000 points with the default candidate counts.
+compiled op: as tensor ops they were ~50 of the pass's ~75 launches, whose host time the GPU waited
+for. It stops early where the reference stops, at the first centre after which every point is
+covered. One host sync per pass (how many picks, and where the cover is complete); 3 passes for
+100 000 points with the default candidate counts.
 """
 import torch
 
@@ -225,6 +226,7 @@ def commit_reference(picks, count, idx, increments, covered, potential):
     device = idx.device
     never = torch.iinfo(torch.int64).max
     slots = torch.arange(m, device=device)
+    count = count.clamp(0, m)  # as the kernels read it
     rank = torch.where(slots < count, slots, never)  # the picks' order; unused slots never cover anything
     first_cover = torch.full((covered.numel(),), never, dtype=torch.int64, device=device)
     first_cover.scatter_reduce_(0, idx[picks.clamp_min(0)].reshape(-1), rank.repeat_interleave(k), "amin")
