@@ -152,10 +152,13 @@ bench_inference_in() {
 }
 # The native backend only: the pure-PyTorch reference takes ~20 s a run (bench-infer-ref times it).
 # INFER_TAG names a second run's files in the same call (bench_inference$INFER_TAG.json, its profile);
-# INFER_TRACE=1 adds the profiled calls' Chrome trace.
+# INFER_TRACE=1 adds the profiled calls' Chrome trace and its benchmarks/trace_report.py summary.
 step_bench-infer() {
   bench_inference_in "$PWD" "bench_inference${INFER_TAG:-}" --profile "$LOGS/profile_inference${INFER_TAG:-}.txt" \
     ${INFER_TRACE:+--trace "$LOGS/trace_inference${INFER_TAG:-}.json"}
+  [ -n "${INFER_TRACE:-}" ] && python benchmarks/trace_report.py "$LOGS/trace_inference${INFER_TAG:-}.json" \
+    > "$LOGS/trace_report${INFER_TAG:-}.txt" 2>&1
+  return 0
 }
 # The same benchmark on a copy of the tree with the files under BASELINE (default .carry/baseline/,
 # repository paths) in place of the working tree's: an A/B of a Python change in one call, on one
