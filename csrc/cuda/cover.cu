@@ -114,7 +114,8 @@ __device__ __forceinline__ void assert_point(int64_t p, int64_t n) {
   CUDA_KERNEL_ASSERT_MSG(p >= 0 && p < n, "msecnet: cover index out of range (valid: rows 0..num_points-1)");
 }
 
-__global__ void __launch_bounds__(kThreads) set_slots_kernel(const int64_t* __restrict__ rows, int32_t* __restrict__ slot, int64_t m, int64_t n) {
+__global__ void __launch_bounds__(kThreads) set_slots_kernel(const int64_t* __restrict__ rows,
+                                                             int32_t* __restrict__ slot, int64_t m, int64_t n) {
   GRID_STRIDE(j, m) {
     assert_point(rows[j], n);
     slot[rows[j]] = static_cast<int32_t>(j);
