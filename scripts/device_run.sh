@@ -50,8 +50,8 @@ sanitize() {
      -p no:cacheprovider -k "$filter" "$@" > "$LOGS/$tool.log" 2>&1; echo "$tool exit $?"; \
    grep -E "^(FAILED|ERROR)|passed|failed|ERROR SUMMARY|RACECHECK SUMMARY|hazard" "$LOGS/$tool.log" | tail -20)
 }
-step_memcheck() {
-  sanitize memcheck "${MEMCHECK_SECONDS:-150}" cuda \
+step_memcheck() {  # MEMCHECK_FILTER narrows the CUDA cases (a pytest -k expression)
+  sanitize memcheck "${MEMCHECK_SECONDS:-150}" "${MEMCHECK_FILTER:-cuda}" \
     ${MEMCHECK_FILES:-test_ops_fps.py test_ops_knn.py test_ops_interpolate.py test_ops_aggregate.py}
 }
 # Shared-memory hazards of the FPS kernels on the cluster cases (70 000-point segments).
