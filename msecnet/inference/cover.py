@@ -116,7 +116,6 @@ def cover_passes(points, patch_size=PATCH_SIZE, seed=0, first_candidates=512, ma
     device = points.device
     potential = initial_potential(n, seed, device)
     covered = torch.zeros(n, dtype=torch.bool, device=device)
-    no_bound = torch.full((2,), -1, dtype=torch.int64, device=device)
     candidates = first_candidates
     while True:
         order = torch.sort(potential, stable=True).indices  # (potential, index) order
@@ -128,7 +127,7 @@ def cover_passes(points, patch_size=PATCH_SIZE, seed=0, first_candidates=512, ma
             first_out = order[m:m + 1]
             bound = torch.cat([potential[first_out], first_out])
         else:
-            bound = no_bound
+            bound = torch.full((2,), -1, dtype=torch.int64, device=device)
         picks, count = replay(potential[cand], cand, bound, among)  # picks: m slots, -1 after `count`
         taken, done = commit(picks, count, idx, increments, covered, potential).tolist()  # the pass's one sync
         picks = picks[:taken]

@@ -85,7 +85,6 @@ def max_over_neighbours(x, relu=False):
     return F.relu(out) if relu else out
 
 
-
 def fold_batchnorm(weight, bias, bn):
     """Weight and bias of Linear followed by an eval-mode BatchNorm as one Linear: inference then
     skips a full pass over the activations for every BatchNorm."""
